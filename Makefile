@@ -1,0 +1,27 @@
+# Set-up and entry points. Every target creates .venv at the repository root when missing.
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: console test test-fast lint bench
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first, from the CPU wheel: a bare range would pull a multi-GB CUDA build.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+console: $(STAMP)
+	$(VENV)/bin/graft console
+
+test: $(STAMP)
+	MUJOCO_GL=egl $(VENV)/bin/pytest -q
+
+test-fast: $(STAMP)
+	MUJOCO_GL=egl $(VENV)/bin/pytest -q -m "not slow and not browser"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .

@@ -1,0 +1,1 @@
+"""The GRAFT lab console: the `graft` CLI, the web server, the viser scene and the run manager."""

@@ -1,0 +1,23 @@
+"""`graft bench ...`: the benchmarks that print the project's speed figures."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+# (name, module, help). Each module exposes `add_arguments(parser)` and `run(args) -> int`.
+BENCHMARKS = (
+    ("learner", "console.commands.bench_learner", "learner throughput: the paper's Table 2 on this machine"),
+    ("actor", "console.commands.bench_actor", "chunk latency at batch 1: consistency vs flow head"),
+    ("sim", "console.commands.bench_sim", "control steps/s with both camera views rendered, and mask cost"),
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    bench = subparsers.add_parser("bench", help="run a benchmark and print its figures")
+    bench_sub = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    for name, module_name, help_text in BENCHMARKS:
+        module = importlib.import_module(module_name)
+        parser = bench_sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(parser)
+        parser.set_defaults(handler=module.run)

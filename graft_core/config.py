@@ -1,0 +1,170 @@
+"""Frozen configuration dataclasses for every module, and the four method presets.
+
+Numbers taken from the paper are named once here, with the equation they come from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+VIEWS: tuple[str, ...] = ("side", "wrist")
+
+
+@dataclass(frozen=True)
+class PrefixConfig:
+    """The frozen VLM prefix (pi0-shaped: image patches of both views + language tokens)."""
+
+    image_size: int = 128  # input images are (image_size, image_size, 3)
+    patch_size: int = 16  # P_v = (image_size / patch_size)^2 patches per view
+    views: tuple[str, ...] = VIEWS
+    width: int = 256  # d
+    depth: int = 4  # L: prefix layers, one expert layer attends to each
+    num_heads: int = 4
+    num_kv_heads: int = 1  # multi-query attention, as Gemma (pi0's language model) uses
+    mlp_width: int = 1024
+    vocab_size: int = 1024  # hashed word vocabulary of the embedded tokenizer
+    max_text_tokens: int = 16
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.num_heads
+
+    @property
+    def patches_per_view(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def num_tokens(self) -> int:
+        return len(self.views) * self.patches_per_view + self.max_text_tokens
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """View-specialised visual anchors: eq. (anchor attention) and eq. (reweighting)."""
+
+    enabled: bool = True
+    num_anchors: int = 8  # N_v per view
+    tau_a: float = 0.5  # cosine-attention temperature, eq. (anchor attention)
+    temperature_g: float = 1.5  # T_g, eq. (reweighting)
+    alpha_g: float = 0.1  # alpha_g, eq. (reweighting)
+    beta_g: float = 0.04  # scale of the centered-tanh adapter before suffix fusion
+    hidden: int = 256  # width of the reweighting MLP W_1
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Action expert (suffix transformer attending to the prefix K/V layer by layer) and its head."""
+
+    head: Literal["consistency", "flow"] = "consistency"
+    width: int = 128  # suffix token width; attention uses the prefix's head_dim
+    mlp_width: int = 512
+    horizon: int = 10  # H
+    action_dim: int = 7  # A
+    state_dim: int = 8
+    flow_steps: int = 10  # K Euler steps of the flow-matching head
+    # Consistency head (Karras/EDM parameterisation, improved consistency training).
+    sigma_min: float = 0.002
+    sigma_max: float = 80.0
+    sigma_data: float = 0.5
+    rho: float = 7.0
+    cm_steps: int = 40  # discretisation N of the Karras schedule for consistency training
+    cm_p_mean: float = -1.1  # lognormal proposal over noise levels (improved CT)
+    cm_p_std: float = 2.0
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    hidden: int = 256
+    num_critics: int = 2  # twin Q
+    polyak_tau: float = 0.005  # target update rate
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    prefix: PrefixConfig = field(default_factory=PrefixConfig)
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+
+
+@dataclass(frozen=True)
+class GroundingConfig:
+    """Training-only region supervision: eq. (FreeDice) and eq. (grounding_loss)."""
+
+    objective: Literal["none", "union", "freedice"] = "freedice"
+    max_proposals: int = 4  # K
+    tau_d: float = 0.1  # fixed FreeDice soft-min temperature tau_D (the paper fixes it, value unstated)
+    lambda_anc: float = 0.25  # anchor-to-proposal term weight, eq. (FreeDice)
+    m_dup: float = 0.90  # redundancy margin, eq. (grounding_loss)
+    alpha: float = 0.4  # FreeDice weight, eq. (grounding_loss)
+    beta: float = 0.5  # redundancy weight, eq. (grounding_loss)
+    period: int = 10  # G: every G iterations an actor-only grounding update
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    horizon: int = 10  # H: window length
+    gamma: float = 0.98  # discount per window, eq. (critic_target)
+    min_online_windows: int = 100  # learning starts once online replay holds this many
+    batch_size: int = 64  # half online, half demo
+
+
+@dataclass(frozen=True)
+class CacheConfig:
+    enabled: bool = True
+    storage_dtype: Literal["bfloat16", "float16", "float32"] = "bfloat16"
+    budget_mb: float = 2048.0  # memory budget; least recently used frames are evicted beyond it
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    critic_updates: int = 2  # critic updates per iteration (Algorithm 1)
+    actor_updates: int = 1
+    lambda_bc: float = 0.5  # eq. (actor_objective)
+    lambda_q: float = 1.0  # eq. (actor_objective)
+    lambda_gen: float = 1.0  # weight of the head's generative objective (consistency / flow matching)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    grad_clip: float = 1.0
+    publish_period: int = 20  # P: publish the trainable weights every P iterations
+    num_threads: int = 2  # torch threads of the learner thread
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    method: str = "graft"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    grounding: GroundingConfig = field(default_factory=GroundingConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    cache: CacheConfig = field(default_factory=CacheConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    seed: int = 0
+
+
+def _preset(method: str, head: str, anchors: bool, objective: str) -> RunConfig:
+    base = RunConfig()
+    model = dataclasses.replace(
+        base.model,
+        expert=dataclasses.replace(base.model.expert, head=head),
+        anchors=dataclasses.replace(base.model.anchors, enabled=anchors),
+    )
+    grounding = dataclasses.replace(base.grounding, objective=objective)
+    return dataclasses.replace(base, method=method, model=model, grounding=grounding)
+
+
+# The paper's four methods (EXPERIMENTS, Baselines and controlled ablations).
+METHODS: dict[str, RunConfig] = {
+    "rl-fm": _preset("rl-fm", "flow", anchors=False, objective="none"),
+    "rl-cp": _preset("rl-cp", "consistency", anchors=False, objective="none"),
+    "graft-union": _preset("graft-union", "consistency", anchors=True, objective="union"),
+    "graft": _preset("graft", "consistency", anchors=True, objective="freedice"),
+}
+
+
+def method_config(name: str) -> RunConfig:
+    """The preset for a method name, with a clear error for an unknown one."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
+    return METHODS[name]
