@@ -59,6 +59,7 @@ class ExpertConfig:
 
     head: Literal["consistency", "flow"] = "consistency"
     width: int = 128  # suffix token width; attention uses the prefix's head_dim
+    num_heads: int = 4  # query heads (a multiple of the prefix's key/value heads)
     mlp_width: int = 512
     horizon: int = 10  # H
     action_dim: int = 7  # A

@@ -1,0 +1,26 @@
+"""`graft bench learner`: the paper's Table 2 (learner throughput, cache off/on) on this machine."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=60, help="learner steps per configuration (the paper used 1000)")
+    parser.add_argument("--batch-size", type=int, default=64, help="windows per learner batch (half online, half demo)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for the learner")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from graft_core.bench.learner_bench import format_learner_table, run_learner_benchmark
+
+    result = run_learner_benchmark(args.steps, args.batch_size, args.threads, args.seed)
+    print(format_learner_table(result))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2))
+    return 0

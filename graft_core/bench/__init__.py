@@ -1,0 +1,1 @@
+"""Benchmarks that print the project's speed figures (never timed tests)."""

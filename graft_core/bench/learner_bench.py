@@ -1,0 +1,153 @@
+"""The paper's Table 2 on this machine: learner throughput of RL-FM and RL-CP, prefix cache off and on.
+
+Replay holds 946 online windows and 10 demonstrations' worth of demo windows (synthetic frames of the
+real shapes: learner cost does not depend on pixel content). Each configuration starts from the same
+seeded policy and runs `steps` learner iterations; "steady" figures are over the second half of the
+steps, after the cache has warmed. A "resident" row holds every frame's prefix output in fp32 memory
+ahead of time: the ceiling any cache can reach.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from graft_core.config import RunConfig, method_config
+from graft_core.learner import Learner
+from graft_core.model.policy import GraftPolicy
+from graft_core.prefix_source import FreshPrefix, ResidentPrefix
+from graft_core.replay.buffer import ReplayBuffers
+from graft_core.synthetic import synthetic_episode
+
+PAPER_STEADY_STEPS_PER_S = {("rl-fm", "off"): 1.990, ("rl-fm", "on"): 6.300, ("rl-cp", "off"): 2.210, ("rl-cp", "on"): 21.960}
+PAPER_SPEEDUPS = {"fm_cache": 3.17, "cp_cache": 9.94, "cp_vs_fm_cached": 3.49}
+ONLINE_WINDOWS = 946  # replay chunks in the paper's measurement
+DEMOS = 10
+
+
+@dataclass
+class BenchRow:
+    method: str
+    steps_k: int  # expert passes per sampled chunk (K)
+    cache: str  # "off", "on" or "resident"
+    total_s: float
+    steady_steps_per_s: float
+    steady_s_per_step: float
+    steady_hit_rate: float | None
+
+
+def build_buffers(cfg: RunConfig, seed: int = 0, demo_length: int = 80) -> ReplayBuffers:
+    """946 online windows (11 successful episodes of 86 steps) and 10 demonstrations."""
+    rng = np.random.default_rng(seed)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    prefix_cfg = cfg.model.prefix
+    for i in range(DEMOS):
+        buffers.add_demonstration(synthetic_episode(f"demo{i}", demo_length, prefix_cfg, rng, demonstration=True))
+    per_episode, episodes = 86, ONLINE_WINDOWS // 86
+    for i in range(episodes):
+        buffers.add_online_episode(synthetic_episode(f"online{i}", per_episode, prefix_cfg, rng))
+    assert buffers.num_online == ONLINE_WINDOWS, buffers.num_online
+    return buffers
+
+
+def run_config(method: str, cache: str, steps: int, batch_size: int, seed: int = 0) -> BenchRow:
+    base = method_config(method)
+    cfg = dataclasses.replace(
+        base,
+        seed=seed,
+        cache=dataclasses.replace(base.cache, enabled=cache == "on"),
+        replay=dataclasses.replace(base.replay, batch_size=batch_size),
+        learner=dataclasses.replace(base.learner, publish_period=10**9),
+    )
+    torch.manual_seed(seed)
+    policy = GraftPolicy(cfg.model)
+    buffers = build_buffers(cfg, seed)
+    source = None
+    if cache == "resident":
+        keys = list(buffers.frames.keys())
+        source = ResidentPrefix(FreshPrefix(policy, buffers.frames), keys)
+    learner = Learner(policy, buffers, cfg, prefix_source=source)
+    times, hits = [], []
+    start = time.perf_counter()
+    for _ in range(steps):
+        stats = learner.step()
+        times.append(stats.seconds)
+        hits.append(stats.metrics.get("cache/hit_rate"))
+    total = time.perf_counter() - start
+    steady = times[len(times) // 2 :]
+    mean_step = statistics.fmean(steady)
+    steady_hits = [h for h in hits[len(hits) // 2 :] if h is not None]
+    return BenchRow(
+        method=method,
+        steps_k=policy.head.num_steps,
+        cache=cache,
+        total_s=total,
+        steady_steps_per_s=1.0 / mean_step,
+        steady_s_per_step=mean_step,
+        steady_hit_rate=steady_hits[-1] if steady_hits else None,
+    )
+
+
+def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, seed: int = 0) -> dict:
+    torch.set_num_threads(threads)
+    rows = [run_config(m, c, steps, batch_size, seed) for m in ("rl-fm", "rl-cp") for c in ("off", "on", "resident")]
+    by = {(r.method, r.cache): r for r in rows}
+
+    def speed(m: str, c: str) -> float:
+        return by[(m, c)].steady_steps_per_s
+
+    speedups = {
+        "fm_cache": speed("rl-fm", "on") / speed("rl-fm", "off"),
+        "cp_cache": speed("rl-cp", "on") / speed("rl-cp", "off"),
+        "cp_vs_fm_cached": speed("rl-cp", "on") / speed("rl-fm", "on"),
+    }
+    ceiling_ratio = {m: by[(m, "on")].steady_s_per_step / by[(m, "resident")].steady_s_per_step for m in ("rl-fm", "rl-cp")}
+    return {
+        "steps": steps,
+        "batch_size": batch_size,
+        "threads": threads,
+        "online_windows": ONLINE_WINDOWS,
+        "rows": [dataclasses.asdict(r) for r in rows],
+        "speedups": speedups,
+        "paper_speedups": PAPER_SPEEDUPS,
+        "cache_on_over_resident": ceiling_ratio,
+        "targets": {
+            "cache_on_within_1.15x_of_resident": all(v <= 1.15 for v in ceiling_ratio.values()),
+            "cp_cached_3x_fm_cached": speedups["cp_vs_fm_cached"] >= 3.0,
+            "cp_cached_at_least_2_steps_per_s": speed("rl-cp", "on") >= 2.0,
+        },
+    }
+
+
+def format_learner_table(result: dict) -> str:
+    lines = [
+        f"Learner throughput: batch {result['batch_size']}, {result['steps']} steps, {result['threads']} threads, "
+        f"{result['online_windows']} online windows + {DEMOS} demonstrations",
+        f"{'Policy formulation':<20}{'Prefix KV cache':<17}{'Total learner (s)':>18}{'Steady (steps/s)':>18}"
+        f"{'Steady (s/step)':>17}{'hit rate':>10}{'paper steps/s':>15}",
+    ]
+    for r in result["rows"]:
+        label = f"{r['method'].upper()} (K={r['steps_k']})"
+        paper = PAPER_STEADY_STEPS_PER_S.get((r["method"], r["cache"]))
+        hit = "" if r["steady_hit_rate"] is None else f"{r['steady_hit_rate']:.2f}"
+        lines.append(
+            f"{label:<20}{r['cache']:<17}{r['total_s']:>18.3f}{r['steady_steps_per_s']:>18.3f}"
+            f"{r['steady_s_per_step']:>17.4f}{hit:>10}{'' if paper is None else f'{paper:.3f}':>15}"
+        )
+    s, p = result["speedups"], result["paper_speedups"]
+    lines += [
+        "",
+        f"RL-FM cache on / off:        {s['fm_cache']:.2f}x (paper {p['fm_cache']}x)",
+        f"RL-CP cache on / off:        {s['cp_cache']:.2f}x (paper {p['cp_cache']}x)",
+        f"RL-CP vs RL-FM, cache on:    {s['cp_vs_fm_cached']:.2f}x (paper {p['cp_vs_fm_cached']}x)",
+        "cache on / resident (s/step): "
+        + ", ".join(f"{m} {v:.3f}x" for m, v in result["cache_on_over_resident"].items())
+        + " (target <= 1.15x)",
+    ]
+    lines += [f"target {name}: {'met' if ok else 'NOT met'}" for name, ok in result["targets"].items()]
+    return "\n".join(lines)

@@ -1,0 +1,157 @@
+"""The learner of Algorithm 1: twin-critic and actor updates on balanced replay, grounding, publication.
+
+Per iteration: one balanced batch (half online, half demo); prefix outputs for s and s' from the
+prefix source (the cache reuses them across iterations); two critic updates; a Polyak target update;
+one actor update (0.5 BC + 1 (-Q) + the head's generative objective); every G iterations an actor-only
+grounding update on proposal-valid demo windows; every P iterations a published weight snapshot.
+Dimension legend: B batch, C critics, H horizon, A action dim, d prefix width.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from graft_core import losses
+from graft_core.config import RunConfig
+from graft_core.model.critics import TwinCritic, make_target, polyak_update
+from graft_core.model.policy import GraftPolicy
+from graft_core.prefix_cache import PrefixKVCache
+from graft_core.prefix_source import CachedPrefix, FreshPrefix, PrefixSource
+from graft_core.publisher import WeightPublisher
+from graft_core.replay.buffer import ReplayBuffers
+from graft_core.replay.sampler import sample_balanced, sample_proposal_demo
+from graft_core.types import PrefixOutput, WindowBatch
+
+
+@dataclass
+class LearnerStats:
+    iteration: int
+    seconds: float
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+def split_prefix(prefix: PrefixOutput, first: int) -> tuple[PrefixOutput, PrefixOutput]:
+    """Rows [:first] and [first:] of a prefix output."""
+    tensors = prefix.to_tensors()
+    head = PrefixOutput.from_tensors({n: t[:first] for n, t in tensors.items()})
+    tail = PrefixOutput.from_tensors({n: t[first:] for n, t in tensors.items()})
+    return head, tail
+
+
+def make_prefix_source(policy: GraftPolicy, buffers: ReplayBuffers, cfg: RunConfig, device: str = "cpu") -> PrefixSource:
+    fresh = FreshPrefix(policy, buffers.frames, device)
+    if not cfg.cache.enabled:
+        return fresh
+    return CachedPrefix(fresh, PrefixKVCache.from_config(cfg.cache))
+
+
+class Learner:
+    def __init__(
+        self,
+        policy: GraftPolicy,
+        buffers: ReplayBuffers,
+        cfg: RunConfig,
+        prefix_source: PrefixSource | None = None,
+        publisher: WeightPublisher | None = None,
+        device: str = "cpu",
+    ) -> None:
+        self.policy, self.buffers, self.cfg, self.device = policy, buffers, cfg, device
+        self.prefix_source = prefix_source or make_prefix_source(policy, buffers, cfg, device)
+        self.publisher = publisher or WeightPublisher()
+        expert = cfg.model.expert
+        self.critic = TwinCritic(cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim).to(device)
+        self.critic_target = make_target(self.critic)
+        lcfg = cfg.learner
+        self.actor_opt = torch.optim.Adam(policy.trainable_parameters(), lr=lcfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lcfg.critic_lr)
+        self.noise = torch.Generator(device=device).manual_seed(cfg.seed)  # head noise
+        self.sampling = np.random.default_rng(cfg.seed)  # replay draws
+        self.iteration = 0
+        self.grounding_on = policy.anchors is not None and cfg.grounding.objective != "none"
+
+    def ready(self) -> bool:
+        return self.buffers.ready(self.cfg.replay.min_online_windows)
+
+    def _states(self, keys: list) -> Tensor:
+        return torch.as_tensor(self.buffers.frames.states(keys), device=self.device)
+
+    def _prefix_pair(self, batch: WindowBatch) -> tuple[PrefixOutput, PrefixOutput]:
+        """Prefix outputs of s and s' from one lookup, so misses are computed in one batch."""
+        both = self.prefix_source.get(list(batch.obs_keys) + list(batch.next_obs_keys))
+        return split_prefix(both, len(batch))
+
+    def step(self) -> LearnerStats:
+        """One iteration of Algorithm 1. Call only when `ready()`."""
+        start = time.perf_counter()
+        cfg = self.cfg
+        self.policy.train()
+        batch = sample_balanced(self.buffers, cfg.replay.batch_size, self.sampling)
+        prefix_s, prefix_next = self._prefix_pair(batch)
+        state_s, state_next = self._states(batch.obs_keys), self._states(batch.next_obs_keys)
+        metrics: dict[str, float] = {}
+        for _ in range(cfg.learner.critic_updates):
+            metrics.update(self.critic_update(batch, prefix_s, state_s, prefix_next, state_next))
+        polyak_update(self.critic_target, self.critic, cfg.model.critic.polyak_tau)
+        for _ in range(cfg.learner.actor_updates):
+            metrics.update(self.actor_update(batch, prefix_s, state_s))
+        self.iteration += 1
+        if self.grounding_on and self.iteration % cfg.grounding.period == 0:
+            metrics.update(self.grounding_update())
+        if self.iteration % cfg.learner.publish_period == 0:
+            self.publish()
+        metrics.update(self.prefix_source.stats())
+        return LearnerStats(self.iteration, time.perf_counter() - start, metrics)
+
+    def critic_update(
+        self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor, prefix_next: PrefixOutput, state_next: Tensor
+    ) -> dict[str, float]:
+        """Eq. (critic_target), eq. (critic_objective): y = R + gamma m min_i Q_target_i(s', a'), a' ~ pi(s')."""
+        with torch.no_grad():
+            next_actions = self.policy.act(prefix_next, state_next, generator=self.noise).actions  # (B, H, A)
+            next_q = self.critic_target(prefix_next.context, state_next, next_actions)  # (C, B)
+            target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
+        q = self.critic(prefix_s.context, state_s, batch.actions)  # (C, B)
+        loss, info = losses.critic_loss(q, target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.learner.grad_clip)
+        self.critic_opt.step()
+        return info
+
+    def actor_update(self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor) -> dict[str, float]:
+        """Eq. (actor_objective) on the one-step (CP) or K-step (FM) sample, plus the head's own loss."""
+        lcfg = self.cfg.learner
+        anchors = self.policy.condition(prefix_s)
+        out = self.policy.act(prefix_s, state_s, anchors=anchors, generator=self.noise)
+        tokens = None if anchors is None else anchors.tokens
+        gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
+        self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
+        q_pi = self.critic(prefix_s.context, state_s, out.actions)  # (C, B)
+        self.critic.requires_grad_(True)
+        loss, info = losses.actor_loss(out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lcfg.lambda_q, gen_loss, lcfg.lambda_gen)
+        self._actor_step(loss)
+        return {**info, **gen_info}
+
+    def grounding_update(self) -> dict[str, float]:
+        """Eq. (grounding_loss) on proposal-valid demo windows: an actor-only update (anchors receive it)."""
+        batch = sample_proposal_demo(self.buffers, self.cfg.replay.batch_size, self.sampling)
+        if batch is None:
+            return {}
+        anchors = self.policy.condition(self.prefix_source.get(batch.obs_keys))
+        loss, info = losses.grounding_loss(anchors.attention, batch.masks, batch.mask_valid, self.cfg.grounding, self.policy.prefix.views)
+        self._actor_step(loss)
+        return info
+
+    def _actor_step(self, loss: Tensor) -> None:
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.policy.trainable_parameters(), self.cfg.learner.grad_clip)
+        self.actor_opt.step()
+
+    def publish(self) -> None:
+        self.publisher.publish(self.policy.trainable_state_dict(), version=self.iteration)

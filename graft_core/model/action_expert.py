@@ -1,0 +1,97 @@
+"""The action expert: suffix tokens [state, anchors, time, noisy chunk] attending to the prefix K/V.
+
+As in pi0, expert layer l attends to the keys and values of prefix layer l concatenated with its own,
+so the prefix runs once per observation and its K/V can be cached. Attention inside the suffix is full.
+
+Dimension legend: B batch, S suffix tokens, T prefix tokens, H horizon, A action dim, d_e expert width,
+nh query heads, H_kv key/value heads, hd head dim.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from graft_core.config import ExpertConfig
+from graft_core.model.layers import MLP, RMSNorm, attention, attention_probs, merge_heads, sinusoidal_embedding, split_heads
+from graft_core.model.prefix import PrefixEncoder
+from graft_core.types import PrefixOutput
+
+
+class ExpertLayer(nn.Module):
+    def __init__(self, cfg: ExpertConfig, num_kv_heads: int, head_dim: int) -> None:
+        super().__init__()
+        if cfg.num_heads % num_kv_heads:
+            raise ValueError(f"expert heads ({cfg.num_heads}) must be a multiple of prefix kv heads ({num_kv_heads})")
+        self.num_heads, self.num_kv_heads = cfg.num_heads, num_kv_heads
+        self.norm_attn = RMSNorm(cfg.width)
+        self.q = nn.Linear(cfg.width, cfg.num_heads * head_dim, bias=False)
+        self.kv = nn.Linear(cfg.width, 2 * num_kv_heads * head_dim, bias=False)
+        self.out = nn.Linear(cfg.num_heads * head_dim, cfg.width, bias=False)
+        self.norm_mlp = RMSNorm(cfg.width)
+        self.mlp = MLP(cfg.width, cfg.mlp_width)
+
+    def forward(
+        self, x: Tensor, prefix_k: Tensor, prefix_v: Tensor, key_mask: Tensor, want_probs: bool = False
+    ) -> tuple[Tensor, Tensor | None]:
+        h = self.norm_attn(x)
+        q = split_heads(self.q(h), self.num_heads)  # (B, nh, S, hd)
+        ks, vs = (split_heads(t, self.num_kv_heads) for t in self.kv(h).chunk(2, dim=-1))  # (B, H_kv, S, hd)
+        k = torch.cat([prefix_k, ks], dim=2)  # (B, H_kv, T + S, hd)
+        v = torch.cat([prefix_v, vs], dim=2)
+        x = x + self.out(merge_heads(attention(q, k, v, key_mask)))
+        x = x + self.mlp(self.norm_mlp(x))
+        probs = attention_probs(q, k, key_mask) if want_probs else None  # (B, nh, S, T + S)
+        return x, probs
+
+
+class ActionExpert(nn.Module):
+    """Maps (prefix, state, anchor tokens, noisy chunk, time) to a chunk-shaped output (B, H, A)."""
+
+    def __init__(self, cfg: ExpertConfig, prefix: PrefixEncoder) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.state_in = nn.Linear(cfg.state_dim, cfg.width)
+        self.action_in = nn.Linear(cfg.action_dim, cfg.width)
+        self.time_in = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
+        self.action_pos = nn.Parameter(torch.randn(cfg.horizon, cfg.width) * 0.02)
+        self.layers = nn.ModuleList(
+            ExpertLayer(cfg, prefix.num_kv_heads, prefix.head_dim) for _ in range(prefix.num_layers)
+        )
+        self.final_norm = RMSNorm(cfg.width)
+        self.action_out = nn.Linear(cfg.width, cfg.action_dim)
+
+    def forward(
+        self,
+        prefix: PrefixOutput,
+        state: Tensor,
+        anchor_tokens: Tensor | None,
+        noisy_actions: Tensor,
+        time: Tensor,
+        return_attention: bool = False,
+    ) -> tuple[Tensor, Tensor | None]:
+        """state (B, 8), anchor_tokens (B, V*N, d_e) or None, noisy_actions (B, H, A), time (B,).
+
+        Returns the output (B, H, A) and, if asked, the final layer's head-averaged attention
+        of the action tokens over the prefix tokens (B, H, T).
+        """
+        b = state.shape[0]
+        cfg = self.cfg
+        time_token = self.time_in(sinusoidal_embedding(time, cfg.width))[:, None]  # (B, 1, d_e)
+        parts = [self.state_in(state)[:, None]]  # (B, 1, d_e)
+        if anchor_tokens is not None:
+            parts.append(anchor_tokens)
+        parts += [time_token, self.action_in(noisy_actions) + self.action_pos]  # (B, H, d_e)
+        x = torch.cat(parts, dim=1)  # (B, S, d_e)
+        suffix_mask = torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device)
+        key_mask = torch.cat([prefix.pad_mask, suffix_mask], dim=1)  # (B, T + S)
+        probs = None
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            x, probs = layer(x, prefix.keys[i], prefix.values[i], key_mask, want_probs=return_attention and i == last)
+        out = self.action_out(self.final_norm(x[:, -cfg.horizon :]))  # (B, H, A)
+        if probs is None:
+            return out, None
+        num_prefix = prefix.pad_mask.shape[1]
+        action_to_prefix = probs[:, :, -cfg.horizon :, :num_prefix].mean(1)  # (B, H, T)
+        return out, action_to_prefix

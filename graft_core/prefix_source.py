@@ -1,0 +1,68 @@
+"""Where the learner gets prefix outputs for replay frames: fresh, cached, or fully resident.
+
+- FreshPrefix recomputes the frozen prefix for every sampled frame (cache off).
+- CachedPrefix serves frames from the prefix-KV cache and computes only the misses (cache on).
+- ResidentPrefix holds every frame's prefix output in fp32 memory ahead of time: the ceiling
+  any cache can reach, used by the learner benchmark.
+Live observations never come through here: the actor always runs the prefix fresh.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+
+import torch
+
+from graft_core.model.obs import batch_from_frames
+from graft_core.model.policy import GraftPolicy
+from graft_core.prefix_cache import PrefixKVCache
+from graft_core.replay.frames import FrameStore
+from graft_core.types import FrameKey, PrefixOutput
+
+
+class PrefixSource(abc.ABC):
+    @abc.abstractmethod
+    def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
+        """Prefix outputs (fp32) of replay frames `keys`, in that order."""
+
+    def stats(self) -> dict[str, float]:
+        return {}
+
+
+class FreshPrefix(PrefixSource):
+    def __init__(self, policy: GraftPolicy, frames: FrameStore, device: torch.device | str = "cpu") -> None:
+        self.policy, self.frames, self.device = policy, frames, device
+
+    def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
+        obs = batch_from_frames(self.frames.get(keys), self.policy.cfg.prefix, self.device)
+        return self.policy.encode(obs)
+
+
+class CachedPrefix(PrefixSource):
+    def __init__(self, fresh: FreshPrefix, cache: PrefixKVCache) -> None:
+        self.fresh, self.cache = fresh, cache
+
+    def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
+        keys = list(keys)
+
+        def compute(positions: list[int]) -> dict[str, torch.Tensor]:
+            return self.fresh.get([keys[i] for i in positions]).to_tensors()
+
+        return PrefixOutput.from_tensors(self.cache.get_or_compute(keys, compute, out_dtype=torch.float32))
+
+    def stats(self) -> dict[str, float]:
+        return {f"cache/{k}": float(v) for k, v in self.cache.stats().items() if isinstance(v, (int, float))}
+
+
+class ResidentPrefix(PrefixSource):
+    """Every frame precomputed into one fp32 table; a lookup is one gather per tensor."""
+
+    def __init__(self, fresh: FreshPrefix, keys: Sequence[FrameKey], chunk: int = 64) -> None:
+        self.row = {k: i for i, k in enumerate(keys)}
+        parts = [fresh.get(list(keys[i : i + chunk])).to_tensors() for i in range(0, len(keys), chunk)]
+        self.table = {name: torch.cat([p[name] for p in parts]) for name in parts[0]}
+
+    def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
+        index = torch.tensor([self.row[k] for k in keys])
+        return PrefixOutput.from_tensors({n: t.index_select(0, index) for n, t in self.table.items()})
