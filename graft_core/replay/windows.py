@@ -1,0 +1,95 @@
+"""Cut a finished episode into the H-step replay windows of the chunk-level MDP.
+
+A window omega_j = (s_j, a^exec_{j:j+H-1}, R_j, s_{j+H}, m_j) starts at every executed step
+j = 0 .. T-1 of an episode with T steps and T + 1 observations s_0 .. s_T.
+
+- Return: R_j is the undiscounted sum r_j + ... + r_{j+H-1} over the steps the window spans.
+  Rewards are sparse (1 at success). The discount gamma is applied once per window, in the critic
+  target y = R + gamma * m * min Q(s', a') (eq. critic_target): the window is one step of the
+  chunk-level MDP, so nothing is discounted inside it.
+- Episode end, terminated (a terminal state: success or an unrecoverable failure): windows with
+  j + H > T are kept. Their actions are padded by repeating the last executed action a_{T-1}, s'
+  is the terminal observation s_T, and R_j sums the rewards up to T. Every window whose span
+  reaches the terminal step (j + H >= T) has m = 0: there is nothing to bootstrap from.
+- Episode end, truncated (time limit) or merely stopped: the last observation is an ordinary state,
+  so the window with j + H == T keeps m = 1, and windows with j + H > T are dropped (there is no
+  s_{j+H} to bootstrap from, and padding would invent actions that were never executed). An
+  episode shorter than H yields no windows. `terminated` takes precedence when both flags are set.
+- Human corrections: a window that spans steps with h_t = 1 is kept with the actions actually
+  executed (the person's where h_t = 1, the policy's elsewhere) and has `has_intervention` set;
+  the replay buffers also put it in the demonstration buffer.
+- Frames are named (episode_id, t); `proposal_key` is (episode_id, j) where the episode carries
+  valid proposal masks for step j, else None.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graft_core.types import EpisodeRecord, Window
+
+
+def frame_key(episode_id: str, step: int) -> tuple[str, int]:
+    """The replay key of observation s_step of an episode."""
+    return (episode_id, int(step))
+
+
+def _check_episode(episode: EpisodeRecord) -> None:
+    t = episode.length
+    if episode.actions.ndim != 2:
+        raise ValueError(
+            f"episode {episode.episode_id!r}: actions must be (T, A), got {episode.actions.shape}"
+        )
+    if len(episode.observations) != t + 1:
+        raise ValueError(
+            f"episode {episode.episode_id!r}: {t} steps need {t + 1} observations, "
+            f"got {len(episode.observations)}"
+        )
+    for name in ("rewards", "interventions"):
+        shape = np.shape(getattr(episode, name))
+        if shape != (t,):
+            raise ValueError(f"episode {episode.episode_id!r}: {name} must be ({t},), got {shape}")
+
+
+def episode_windows(episode: EpisodeRecord, horizon: int, gamma: float) -> list[Window]:
+    """All valid windows of `episode`, in step order (see the module docstring for the end rules).
+
+    `gamma` is the per-window discount of the critic target; it is checked here but not applied,
+    because R_j is the plain sum of the rewards inside the window.
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+    _check_episode(episode)
+
+    t_len = episode.length
+    actions = np.asarray(episode.actions, dtype=np.float32)
+    rewards = np.asarray(episode.rewards, dtype=np.float32)
+    interventions = np.asarray(episode.interventions, dtype=bool)
+    eid = episode.episode_id
+    terminated = bool(episode.terminated)
+    # Cumulative sums give every R_j and "any h_t in the span" without a per-window loop over steps.
+    reward_cum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
+    interv_cum = np.concatenate([[0], np.cumsum(interventions, dtype=np.int64)])
+
+    last_start = t_len - 1 if terminated else t_len - horizon
+    windows: list[Window] = []
+    for j in range(last_start + 1):
+        end = min(j + horizon, t_len)  # one past the last executed step inside the window
+        chunk = actions[j:end]
+        if end - j < horizon:  # terminated episode: pad with the last executed action
+            chunk = np.concatenate([chunk, np.repeat(actions[-1:], horizon - (end - j), axis=0)])
+        proposal = episode.proposals.get(j)
+        windows.append(
+            Window(
+                obs_key=frame_key(eid, j),
+                next_obs_key=frame_key(eid, end),
+                actions=np.ascontiguousarray(chunk),
+                ret=float(reward_cum[end] - reward_cum[j]),
+                bootstrap=0.0 if (terminated and j + horizon >= t_len) else 1.0,
+                has_intervention=bool(interv_cum[end] - interv_cum[j] > 0),
+                proposal_key=frame_key(eid, j) if proposal is not None and proposal.any_valid else None,
+            )
+        )
+    return windows

@@ -1,0 +1,248 @@
+"""Replay windows, routing of interventions, proposal masks and balanced sampling on toy episodes."""
+
+from __future__ import annotations
+
+import threading
+import zlib
+
+import numpy as np
+import pytest
+import torch
+
+from graft_core.config import ReplayConfig
+from graft_core.replay import (
+    FrameStore,
+    ReplayBuffers,
+    episode_windows,
+    sample_balanced,
+    sample_proposal_demo,
+)
+from graft_core.types import EpisodeRecord, ProposalMasks
+
+H, A, V, K, P = 10, 7, 2, 4, 16
+
+
+def make_episode(
+    eid: str,
+    length: int,
+    *,
+    terminated: bool,
+    success: bool = False,
+    interventions: tuple[int, ...] = (),
+    proposal_steps: tuple[int, ...] = (),
+    demo: bool = False,
+) -> EpisodeRecord:
+    rng = np.random.default_rng(zlib.crc32(eid.encode()))
+    obs = [
+        {
+            "images": {
+                "side": np.full((8, 8, 3), t % 256, np.uint8),
+                "wrist": np.full((8, 8, 3), (t + 100) % 256, np.uint8),
+            },
+            "instruction": f"task {eid}",
+            "state": np.full(8, t, np.float32),
+        }
+        for t in range(length + 1)
+    ]
+    # Action t carries its step index in dim 0, so a window's actions can be traced back.
+    actions = rng.uniform(-1, 1, (length, A)).astype(np.float32)
+    actions[:, 0] = np.arange(length) / max(length, 1)
+    rewards = np.zeros(length, np.float32)
+    if success:
+        rewards[-1] = 1.0
+    h = np.zeros(length, bool)
+    h[list(interventions)] = True
+    proposals = {}
+    for t in proposal_steps:
+        valid = np.zeros((V, K), bool)
+        valid[0, :2] = True
+        proposals[t] = ProposalMasks(masks=np.full((V, K, P), 0.5, np.float32), valid=valid)
+    return EpisodeRecord(
+        episode_id=eid,
+        observations=obs,
+        actions=actions,
+        rewards=rewards,
+        interventions=h,
+        terminated=terminated,
+        truncated=not terminated,
+        is_demonstration=demo,
+        proposals=proposals,
+        success=success,
+    )
+
+
+def buffers(**kw) -> ReplayBuffers:
+    return ReplayBuffers(ReplayConfig(horizon=H), num_views=V, max_proposals=K, num_patches=P, **kw)
+
+
+def test_terminated_episode_keeps_padded_end_windows_without_bootstrap():
+    ep = make_episode("term", 25, terminated=True, success=True)
+    ws = episode_windows(ep, H, 0.98)
+    assert len(ws) == 25  # one window per executed step
+    assert [w.obs_key for w in ws] == [("term", j) for j in range(25)]
+    # Full windows that end before the terminal step bootstrap; those reaching it do not.
+    assert [w.bootstrap for w in ws] == [1.0] * 15 + [0.0] * 10
+    assert ws[14].next_obs_key == ("term", 24) and ws[14].ret == 0.0
+    # The sparse success reward lands in every window whose span covers the last step.
+    assert [w.ret for w in ws] == [0.0] * 15 + [1.0] * 10
+    last = ws[-1]
+    assert last.next_obs_key == ("term", 25)  # the terminal observation
+    assert last.actions.shape == (H, A)
+    np.testing.assert_array_equal(last.actions, np.repeat(ep.actions[-1:], H, axis=0))
+    np.testing.assert_array_equal(ws[20].actions[:5], ep.actions[20:25])
+    np.testing.assert_array_equal(ws[20].actions[5:], np.repeat(ep.actions[-1:], 5, axis=0))
+
+
+def test_truncated_episode_drops_windows_past_the_end():
+    ep = make_episode("trunc", 25, terminated=False)
+    ws = episode_windows(ep, H, 0.98)
+    assert len(ws) == 25 - H + 1
+    assert ws[-1].obs_key == ("trunc", 15) and ws[-1].next_obs_key == ("trunc", 25)
+    assert all(w.bootstrap == 1.0 for w in ws)
+    np.testing.assert_array_equal(ws[-1].actions, ep.actions[15:25])
+    assert episode_windows(make_episode("short", H - 1, terminated=False), H, 0.98) == []
+
+
+def test_window_return_is_undiscounted_sum_inside_window():
+    ep = make_episode("r", 12, terminated=False)
+    ep.rewards[[3, 5]] = 1.0
+    ws = episode_windows(ep, H, 0.5)
+    assert [w.ret for w in ws] == [2.0, 2.0, 2.0]
+
+
+def test_intervention_windows_go_to_demo_buffer_only_when_they_span_a_correction():
+    ep = make_episode("int", 30, terminated=True, interventions=(12, 13))
+    ws = episode_windows(ep, H, 0.98)
+    flagged = [w.obs_key[1] for w in ws if w.has_intervention]
+    assert flagged == list(range(3, 14))  # windows j with j <= 13 and j + H - 1 >= 12
+    rb = buffers()
+    assert rb.add_online_episode(ep) == 30
+    assert rb.num_online == 30 and rb.num_demo == len(flagged)
+    demo_starts = {w.obs_key[1] for w in rb.demo.sample(200, np.random.default_rng(0))}
+    assert demo_starts <= set(flagged)
+    # Executed (the person's) actions are kept as they are.
+    np.testing.assert_array_equal(ws[5].actions, ep.actions[5:15])
+
+
+def test_demonstration_goes_to_demo_and_frames_are_batched():
+    rb = buffers()
+    demo = make_episode("demo", 20, terminated=True, success=True, demo=True)
+    assert rb.add_demonstration(demo) == 20
+    assert rb.num_demo == 20 and rb.num_online == 0 and not rb.ready(1)
+    with pytest.raises(ValueError, match="demonstration"):
+        rb.add_online_episode(demo)
+    with pytest.raises(ValueError, match="already"):
+        rb.add_demonstration(demo)
+    assert len(rb.frames) == 21 and ("demo", 20) in rb.frames
+    got = rb.frames.get([("demo", 3), ("demo", 20), ("demo", 3)])
+    assert got["images"]["side"].shape == (3, 8, 8, 3) and got["images"]["side"].dtype == np.uint8
+    assert got["images"]["wrist"][1, 0, 0, 0] == 120
+    assert got["state"].dtype == np.float32 and got["state"][:, 0].tolist() == [3.0, 20.0, 3.0]
+    assert got["instruction"] == ["task demo"] * 3
+    with pytest.raises(KeyError):
+        rb.frames.get([("nope", 0)])
+
+
+def test_proposal_keys_and_annotation_update_the_proposal_valid_set():
+    rb = buffers()
+    rb.add_demonstration(make_episode("d", 15, terminated=True, proposal_steps=(0, 4), demo=True))
+    ws = episode_windows(make_episode("d", 15, terminated=True, proposal_steps=(0, 4)), H, 0.98)
+    assert [j for j, w in enumerate(ws) if w.proposal_key is not None] == [0, 4]
+    assert ws[4].proposal_key == ("d", 4)
+    assert rb.proposal_valid_demo_count == 2
+
+    batch = sample_proposal_demo(rb, 16, torch.Generator().manual_seed(0))
+    assert batch is not None and set(k[1] for k in batch.obs_keys) <= {0, 4}
+    assert batch.masks.shape == (16, V, K, P) and bool(batch.mask_valid[:, 0, :2].all())
+    assert not bool(batch.mask_valid[:, 1].any())
+
+    # A person annotates frame 7 and clears frame 0: the proposal-valid set follows.
+    valid = np.zeros((V, K), bool)
+    valid[1, 0] = True
+    rb.set_proposals(("d", 7), ProposalMasks(np.ones((V, K, P), np.float32), valid))
+    rb.set_proposals(("d", 0), ProposalMasks(np.zeros((V, K, P), np.float32), np.zeros((V, K), bool)))
+    assert rb.proposal_valid_demo_count == 2
+    batch = sample_proposal_demo(rb, 32, np.random.default_rng(1))
+    assert {k[1] for k in batch.obs_keys} == {4, 7}
+    rows7 = [i for i, k in enumerate(batch.obs_keys) if k == ("d", 7)]
+    assert batch.masks[rows7, 1, 0].eq(1.0).all() and batch.mask_valid[rows7].sum() == len(rows7)
+
+    empty = buffers()
+    empty.add_demonstration(make_episode("e", 12, terminated=True, demo=True))
+    assert sample_proposal_demo(empty, 4, np.random.default_rng(0)) is None
+
+
+def test_frame_store_proposals_pad_and_default_to_zero():
+    fs = FrameStore()
+    fs.add_episode(make_episode("f", 5, terminated=True, proposal_steps=(2,)))
+    masks, valid = fs.proposals([("f", 2), ("f", 1), None], V, K + 2, P)
+    assert masks.shape == (3, V, K + 2, P) and valid.shape == (3, V, K + 2)
+    assert valid[0].sum() == 2 and not valid[1:].any() and masks[1:].sum() == 0
+    with pytest.raises(ValueError):
+        fs.proposals([("f", 2)], V, K - 1, P)
+
+
+def _filled_buffers() -> ReplayBuffers:
+    rb = buffers()
+    rb.add_demonstration(make_episode("demo", 20, terminated=True, success=True, demo=True))
+    rb.add_online_episode(make_episode("on0", 30, terminated=False))
+    rb.add_online_episode(make_episode("on1", 25, terminated=True, interventions=(20,)))
+    return rb
+
+
+@pytest.mark.parametrize("batch_size", [64, 7])
+def test_balanced_sampling_proportions_shapes_and_values(batch_size):
+    rb = _filled_buffers()
+    assert rb.ready(40) and not rb.ready(1000)
+    batch = sample_balanced(rb, batch_size, torch.Generator().manual_seed(3))
+    n_demo = batch_size // 2
+    assert len(batch) == batch_size
+    assert int(batch.from_demo.sum()) == n_demo
+    assert batch.from_demo.tolist() == [False] * (batch_size - n_demo) + [True] * n_demo
+    assert batch.actions.shape == (batch_size, H, A) and batch.actions.dtype == torch.float32
+    assert batch.actions.abs().max() <= 1.0
+    assert batch.returns.shape == batch.bootstrap.shape == (batch_size,)
+    assert batch.masks.shape == (batch_size, V, K, P) and batch.mask_valid.shape == (batch_size, V, K)
+    online_eps = {k[0] for k in batch.obs_keys[: batch_size - n_demo]}
+    assert online_eps <= {"on0", "on1"}
+    demo_eps = {k[0] for k in batch.obs_keys[batch_size - n_demo :]}
+    assert demo_eps <= {"demo", "on1"}  # on1's intervention windows are demo windows too
+
+
+def test_balanced_sampling_is_reproducible_with_a_seed():
+    rb = _filled_buffers()
+    for make_gen in (lambda: torch.Generator().manual_seed(5), lambda: np.random.default_rng(5)):
+        a, b = sample_balanced(rb, 32, make_gen()), sample_balanced(rb, 32, make_gen())
+        assert a.obs_keys == b.obs_keys and torch.equal(a.actions, b.actions)
+    c = sample_balanced(rb, 32, torch.Generator().manual_seed(6))
+    assert c.obs_keys != a.obs_keys
+
+
+def test_empty_demo_buffer_is_a_clear_error():
+    rb = buffers()
+    rb.add_online_episode(make_episode("on", 30, terminated=False))
+    with pytest.raises(ValueError, match="demonstration buffer is empty"):
+        sample_balanced(rb, 8, np.random.default_rng(0))
+    assert len(sample_balanced(rb, 1, np.random.default_rng(0))) == 1
+
+
+def test_actor_thread_adds_while_learner_samples():
+    rb = _filled_buffers()
+    errors: list[BaseException] = []
+
+    def actor() -> None:
+        try:
+            for i in range(20):
+                rb.add_online_episode(make_episode(f"live{i}", 15, terminated=True, interventions=(i % 15,)))
+        except BaseException as err:  # surfaced below: a thread's exception does not fail the test
+            errors.append(err)
+
+    thread = threading.Thread(target=actor)
+    thread.start()
+    gen = np.random.default_rng(0)
+    while thread.is_alive():
+        batch = sample_balanced(rb, 16, gen)
+        assert all(k in rb.frames for k in batch.obs_keys + batch.next_obs_keys)
+    thread.join()
+    assert not errors
+    assert rb.num_online == (30 - H + 1) + 25 + 20 * 15
