@@ -43,7 +43,9 @@ def split_prefix(prefix: PrefixOutput, first: int) -> tuple[PrefixOutput, Prefix
     return head, tail
 
 
-def make_prefix_source(policy: GraftPolicy, buffers: ReplayBuffers, cfg: RunConfig, device: str = "cpu") -> PrefixSource:
+def make_prefix_source(
+    policy: GraftPolicy, buffers: ReplayBuffers, cfg: RunConfig, device: str = "cpu"
+) -> PrefixSource:
     fresh = FreshPrefix(policy, buffers.frames, device)
     if not cfg.cache.enabled:
         return fresh
@@ -64,7 +66,9 @@ class Learner:
         self.prefix_source = prefix_source or make_prefix_source(policy, buffers, cfg, device)
         self.publisher = publisher or WeightPublisher()
         expert = cfg.model.expert
-        self.critic = TwinCritic(cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim).to(device)
+        self.critic = TwinCritic(
+            cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim
+        ).to(device)
         self.critic_target = make_target(self.critic)
         lcfg = cfg.learner
         self.actor_opt = torch.optim.Adam(policy.trainable_parameters(), lr=lcfg.actor_lr)
@@ -108,13 +112,20 @@ class Learner:
         return LearnerStats(self.iteration, time.perf_counter() - start, metrics)
 
     def critic_update(
-        self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor, prefix_next: PrefixOutput, state_next: Tensor
+        self,
+        batch: WindowBatch,
+        prefix_s: PrefixOutput,
+        state_s: Tensor,
+        prefix_next: PrefixOutput,
+        state_next: Tensor,
     ) -> dict[str, float]:
         """Eq. (critic_target), eq. (critic_objective): y = R + gamma m min_i Q_target_i(s', a'), a' ~ pi(s')."""
         with torch.no_grad():
             next_actions = self.policy.act(prefix_next, state_next, generator=self.noise).actions  # (B, H, A)
             next_q = self.critic_target(prefix_next.context, state_next, next_actions)  # (C, B)
-            target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
+            target = losses.critic_target(
+                batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma
+            )  # (B,)
         q = self.critic(prefix_s.context, state_s, batch.actions)  # (C, B)
         loss, info = losses.critic_loss(q, target)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -129,11 +140,15 @@ class Learner:
         anchors = self.policy.condition(prefix_s)
         out = self.policy.act(prefix_s, state_s, anchors=anchors, generator=self.noise)
         tokens = None if anchors is None else anchors.tokens
-        gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
+        gen_loss, gen_info = self.policy.head.generative_loss(
+            prefix_s, state_s, tokens, batch.actions, self.noise
+        )
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
         q_pi = self.critic(prefix_s.context, state_s, out.actions)  # (C, B)
         self.critic.requires_grad_(True)
-        loss, info = losses.actor_loss(out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lcfg.lambda_q, gen_loss, lcfg.lambda_gen)
+        loss, info = losses.actor_loss(
+            out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lcfg.lambda_q, gen_loss, lcfg.lambda_gen
+        )
         self._actor_step(loss)
         return {**info, **gen_info}
 
@@ -143,7 +158,9 @@ class Learner:
         if batch is None:
             return {}
         anchors = self.policy.condition(self.prefix_source.get(batch.obs_keys))
-        loss, info = losses.grounding_loss(anchors.attention, batch.masks, batch.mask_valid, self.cfg.grounding, self.policy.prefix.views)
+        loss, info = losses.grounding_loss(
+            anchors.attention, batch.masks, batch.mask_valid, self.cfg.grounding, self.policy.prefix.views
+        )
         self._actor_step(loss)
         return info
 

@@ -8,8 +8,12 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--steps", type=int, default=60, help="learner steps per configuration (the paper used 1000)")
-    parser.add_argument("--batch-size", type=int, default=64, help="windows per learner batch (half online, half demo)")
+    parser.add_argument(
+        "--steps", type=int, default=60, help="learner steps per configuration (the paper used 1000)"
+    )
+    parser.add_argument(
+        "--batch-size", type=int, default=64, help="windows per learner batch (half online, half demo)"
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch threads for the learner")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")

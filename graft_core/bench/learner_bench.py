@@ -24,7 +24,12 @@ from graft_core.prefix_source import FreshPrefix, ResidentPrefix
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.synthetic import synthetic_episode
 
-PAPER_STEADY_STEPS_PER_S = {("rl-fm", "off"): 1.990, ("rl-fm", "on"): 6.300, ("rl-cp", "off"): 2.210, ("rl-cp", "on"): 21.960}
+PAPER_STEADY_STEPS_PER_S = {
+    ("rl-fm", "off"): 1.990,
+    ("rl-fm", "on"): 6.300,
+    ("rl-cp", "off"): 2.210,
+    ("rl-cp", "on"): 21.960,
+}
 PAPER_SPEEDUPS = {"fm_cache": 3.17, "cp_cache": 9.94, "cp_vs_fm_cached": 3.49}
 ONLINE_WINDOWS = 946  # replay chunks in the paper's measurement
 DEMOS = 10
@@ -106,7 +111,9 @@ def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, se
         "cp_cache": speed("rl-cp", "on") / speed("rl-cp", "off"),
         "cp_vs_fm_cached": speed("rl-cp", "on") / speed("rl-fm", "on"),
     }
-    ceiling_ratio = {m: by[(m, "on")].steady_s_per_step / by[(m, "resident")].steady_s_per_step for m in ("rl-fm", "rl-cp")}
+    ceiling_ratio = {
+        m: by[(m, "on")].steady_s_per_step / by[(m, "resident")].steady_s_per_step for m in ("rl-fm", "rl-cp")
+    }
     return {
         "steps": steps,
         "batch_size": batch_size,

@@ -16,13 +16,19 @@ from graft_core.config import CriticConfig
 class TwinCritic(nn.Module):
     """C independent MLPs on [pooled context c, state, flattened chunk]; the frozen prefix gives c."""
 
-    def __init__(self, cfg: CriticConfig, context_dim: int, state_dim: int, horizon: int, action_dim: int) -> None:
+    def __init__(
+        self, cfg: CriticConfig, context_dim: int, state_dim: int, horizon: int, action_dim: int
+    ) -> None:
         super().__init__()
         in_dim = context_dim + state_dim + horizon * action_dim
         self.nets = nn.ModuleList(
             nn.Sequential(
-                nn.Linear(in_dim, cfg.hidden), nn.LayerNorm(cfg.hidden), nn.SiLU(),
-                nn.Linear(cfg.hidden, cfg.hidden), nn.LayerNorm(cfg.hidden), nn.SiLU(),
+                nn.Linear(in_dim, cfg.hidden),
+                nn.LayerNorm(cfg.hidden),
+                nn.SiLU(),
+                nn.Linear(cfg.hidden, cfg.hidden),
+                nn.LayerNorm(cfg.hidden),
+                nn.SiLU(),
                 nn.Linear(cfg.hidden, 1),
             )
             for _ in range(cfg.num_critics)

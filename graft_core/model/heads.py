@@ -88,7 +88,9 @@ class ConsistencyHead(ActionHead):
         super().__init__(cfg, expert)
         sigmas = losses.karras_sigmas(cfg.cm_steps, cfg.sigma_min, cfg.sigma_max, cfg.rho)
         self.register_buffer("sigmas", sigmas, persistent=False)
-        self.register_buffer("pair_probs", losses.ict_noise_index_probs(sigmas, cfg.cm_p_mean, cfg.cm_p_std), persistent=False)
+        self.register_buffer(
+            "pair_probs", losses.ict_noise_index_probs(sigmas, cfg.cm_p_mean, cfg.cm_p_std), persistent=False
+        )
         self.huber_c = 0.00054 * math.sqrt(cfg.horizon * cfg.action_dim)
 
     @property
@@ -96,7 +98,12 @@ class ConsistencyHead(ActionHead):
         return 1
 
     def denoise(
-        self, prefix: PrefixOutput, state: Tensor, anchor_tokens: Tensor | None, x: Tensor, sigma: Tensor,
+        self,
+        prefix: PrefixOutput,
+        state: Tensor,
+        anchor_tokens: Tensor | None,
+        x: Tensor,
+        sigma: Tensor,
         return_attention: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
         """x (B, H, A) noisy chunk at noise level sigma (B,) -> estimate of the clean chunk."""
@@ -105,7 +112,9 @@ class ConsistencyHead(ActionHead):
         c_skip = sd**2 / ((s - smin) ** 2 + sd**2)
         c_out = sd * (s - smin) / torch.sqrt(sd**2 + s**2)
         c_in = 1.0 / torch.sqrt(s**2 + sd**2)
-        out, attn = self.expert(prefix, state, anchor_tokens, c_in * x, 0.25 * torch.log(sigma), return_attention)
+        out, attn = self.expert(
+            prefix, state, anchor_tokens, c_in * x, 0.25 * torch.log(sigma), return_attention
+        )
         return c_skip * x + c_out * out, attn
 
     def sample(self, prefix, state, anchor_tokens, generator=None, return_attention=False) -> HeadSample:
@@ -120,9 +129,13 @@ class ConsistencyHead(ActionHead):
         pair = torch.multinomial(self.pair_probs, b, replacement=True, generator=generator)  # (B,)
         sigma_cur, sigma_next = self.sigmas[pair], self.sigmas[pair + 1]
         z = _noise(actions.shape, actions, generator)
-        student, _ = self.denoise(prefix, state, anchor_tokens, actions + sigma_next[:, None, None] * z, sigma_next)
+        student, _ = self.denoise(
+            prefix, state, anchor_tokens, actions + sigma_next[:, None, None] * z, sigma_next
+        )
         with torch.no_grad():
-            target, _ = self.denoise(prefix, state, anchor_tokens, actions + sigma_cur[:, None, None] * z, sigma_cur)
+            target, _ = self.denoise(
+                prefix, state, anchor_tokens, actions + sigma_cur[:, None, None] * z, sigma_cur
+            )
         return losses.consistency_training_loss(student, target, sigma_next, sigma_cur, self.huber_c)
 
 

@@ -29,7 +29,9 @@ def batch_from_frames(frames: dict, cfg: PrefixConfig, device: torch.device | st
     )
 
 
-def batch_from_observations(observations: Sequence[dict], cfg: PrefixConfig, device: torch.device | str = "cpu") -> ObsBatch:
+def batch_from_observations(
+    observations: Sequence[dict], cfg: PrefixConfig, device: torch.device | str = "cpu"
+) -> ObsBatch:
     """A list of observation-contract dicts (images, instruction, state) -> ObsBatch."""
     frames = {
         "images": {v: np.stack([o["images"][v] for o in observations]) for v in cfg.views},

@@ -73,7 +73,9 @@ class GraftPolicy(nn.Module):
         if anchors is None:
             anchors = self.condition(prefix)
         tokens = None if anchors is None else anchors.tokens
-        sample = self.head.sample(prefix, state, tokens, generator=generator, return_attention=return_attention)
+        sample = self.head.sample(
+            prefix, state, tokens, generator=generator, return_attention=return_attention
+        )
         return PolicyOutput(sample.actions, sample.raw, anchors, sample.action_attention)
 
     @torch.no_grad()
@@ -103,5 +105,7 @@ class GraftPolicy(nn.Module):
         own = {k for k in self.state_dict() if not k.startswith("prefix.")}
         if set(state) != own:
             missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)
-            raise ValueError(f"trainable weights do not match this policy: missing {missing[:5]}, unexpected {unexpected[:5]}")
+            raise ValueError(
+                f"trainable weights do not match this policy: missing {missing[:5]}, unexpected {unexpected[:5]}"
+            )
         self.load_state_dict(state, strict=False)

@@ -43,15 +43,27 @@ class FrameStore:
             self._frames.update(frames)
             self._proposals.update(proposals)
 
-    def get(self, keys: Sequence[FrameKey]) -> dict:
-        """Batch the frames of `keys`: images {view: (B, H, W, 3) uint8}, state (B, 8), instruction."""
+    def keys(self) -> list[FrameKey]:
+        with self._lock:
+            return list(self._frames)
+
+    def _lookup(self, keys: Sequence[FrameKey]) -> list[dict]:
         with self._lock:
             try:
                 frames = [self._frames[k] for k in keys]
             except KeyError as err:
                 raise KeyError(f"frame {err.args[0]!r} is not in the frame store") from None
         if not frames:
-            raise ValueError("get() needs at least one key")
+            raise ValueError("a frame lookup needs at least one key")
+        return frames
+
+    def states(self, keys: Sequence[FrameKey]) -> np.ndarray:
+        """(B, 8) float32 states of `keys`: all the learner needs when the prefix comes from the cache."""
+        return np.stack([f["state"] for f in self._lookup(keys)])
+
+    def get(self, keys: Sequence[FrameKey]) -> dict:
+        """Batch the frames of `keys`: images {view: (B, H, W, 3) uint8}, state (B, 8), instruction."""
+        frames = self._lookup(keys)
         return {
             "images": {v: np.stack([f["images"][v] for f in frames]) for v in frames[0]["images"]},
             "state": np.stack([f["state"] for f in frames]),

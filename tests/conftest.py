@@ -1,0 +1,7 @@
+"""Test session set-up: offscreen rendering for the simulation tests."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")

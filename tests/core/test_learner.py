@@ -1,0 +1,123 @@
+"""The learner of Algorithm 1 on a tiny model: what it trains, the cache's exactness, publication."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from graft_core.learner import Learner
+from graft_core.model.policy import GraftPolicy
+from graft_core.replay.buffer import ReplayBuffers
+from graft_core.synthetic import synthetic_episode
+from tests.tiny_config import tiny_run_config
+
+
+def _buffers(cfg, seed=0, online_episodes=2):
+    rng = np.random.default_rng(seed)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    pc = cfg.model.prefix
+    for i in range(2):
+        buffers.add_demonstration(
+            synthetic_episode(f"d{i}", 12, pc, rng, demonstration=True, proposal_every=3)
+        )
+    for i in range(online_episodes):
+        buffers.add_online_episode(
+            synthetic_episode(f"o{i}", 12, pc, rng, success=i % 2 == 0, intervention_steps=(2, 5))
+        )
+    return buffers
+
+
+def _learner(cfg, seed=0):
+    torch.manual_seed(seed)
+    policy = GraftPolicy(cfg.model)
+    return Learner(policy, _buffers(cfg, seed), cfg)
+
+
+def test_not_ready_until_min_online_windows():
+    cfg = tiny_run_config("graft")
+    cfg = dataclasses.replace(cfg, replay=dataclasses.replace(cfg.replay, min_online_windows=100))
+    assert not _learner(cfg).ready()
+
+
+@pytest.mark.parametrize("method", ["rl-fm", "rl-cp", "graft"])
+def test_updates_change_only_trainable_parameters(method):
+    learner = _learner(tiny_run_config(method))
+    assert learner.ready()
+    prefix_before = {k: v.clone() for k, v in learner.policy.prefix.state_dict().items()}
+    trainable_before = learner.policy.trainable_state_dict()
+    critic_before = [p.clone() for p in learner.critic.parameters()]
+    for _ in range(3):
+        stats = learner.step()
+    assert np.isfinite(list(stats.metrics.values())).all()
+    for name, value in learner.policy.prefix.state_dict().items():
+        assert torch.equal(value, prefix_before[name]), f"prefix weight {name} changed"
+    assert all(p.grad is None for p in learner.policy.prefix.parameters())
+    changed = [
+        k for k, v in learner.policy.trainable_state_dict().items() if not torch.equal(v, trainable_before[k])
+    ]
+    assert changed, "no trainable weight moved"
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, learner.critic.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("method", ["rl-cp", "graft"])
+def test_cache_on_equals_cache_off(method):
+    base = tiny_run_config(method)
+    results = []
+    for enabled in (False, True):
+        cfg = dataclasses.replace(
+            base, cache=dataclasses.replace(base.cache, enabled=enabled, storage_dtype="float32")
+        )
+        learner = _learner(cfg, seed=3)
+        for _ in range(4):
+            learner.step()
+        results.append(
+            (learner.policy.trainable_state_dict(), [p.detach().clone() for p in learner.critic.parameters()])
+        )
+        if enabled:
+            assert learner.prefix_source.cache.stats()["hits"] > 0
+    (policy_off, critic_off), (policy_on, critic_on) = results
+    for name in policy_off:
+        torch.testing.assert_close(policy_on[name], policy_off[name], atol=1e-5, rtol=0)
+    for a, b in zip(critic_off, critic_on, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+def test_publishes_every_p_iterations_and_snapshot_loads():
+    cfg = tiny_run_config("graft")  # publish_period = 2
+    learner = _learner(cfg)
+    learner.step()
+    assert learner.publisher.latest() is None
+    learner.step()
+    snapshot = learner.publisher.latest()
+    assert snapshot is not None and snapshot.version == 2
+    assert learner.publisher.latest(newer_than=2) is None
+    actor_policy = GraftPolicy(cfg.model)
+    actor_policy.load_trainable_state_dict(snapshot.state)
+    learner.step()  # later updates do not leak into the published copy
+    name = next(iter(snapshot.state))
+    assert torch.equal(actor_policy.state_dict()[name], snapshot.state[name])
+
+
+def test_grounding_update_trains_anchors_only():
+    cfg = tiny_run_config("graft")
+    learner = _learner(cfg)
+    assert learner.buffers.proposal_valid_demo_count > 0
+    before = learner.policy.trainable_state_dict()
+    info = learner.grounding_update()
+    assert info["ground/total"] > 0
+    after = learner.policy.trainable_state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith("anchors.") for k in moved), moved
+
+
+def test_grounding_runs_every_g_iterations():
+    cfg = tiny_run_config("graft-union")  # grounding period = 2
+    learner = _learner(cfg)
+    first, second = learner.step(), learner.step()
+    assert "ground/total" not in first.metrics
+    assert "ground/total" in second.metrics
+    no_anchor = _learner(tiny_run_config("rl-cp"))
+    assert not any(k.startswith("ground/") for k in [*no_anchor.step().metrics, *no_anchor.step().metrics])

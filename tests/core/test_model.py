@@ -1,0 +1,120 @@
+"""The model's shapes and contracts: prefix K/V, anchors, both heads, critics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from graft_core.model.critics import TwinCritic
+from graft_core.model.obs import batch_from_observations
+from graft_core.model.policy import GraftPolicy
+from graft_core.synthetic import synthetic_episode
+from tests.tiny_config import tiny_run_config
+
+
+def _obs(cfg, n=3, seed=0, instruction=None):
+    ep = synthetic_episode("e", n, cfg.model.prefix, np.random.default_rng(seed))
+    observations = ep.observations[:n]
+    if instruction is not None:
+        observations = [{**o, "instruction": instruction} for o in observations]
+    return batch_from_observations(observations, cfg.model.prefix)
+
+
+@pytest.mark.parametrize("method", ["rl-fm", "rl-cp", "graft-union", "graft"])
+def test_sampled_chunks_have_shape_and_range(method):
+    cfg = tiny_run_config(method)
+    torch.manual_seed(0)
+    policy = GraftPolicy(cfg.model)
+    # Large state values push the raw output beyond the bounds; the chunk must still be clamped.
+    obs = _obs(cfg, n=4)
+    obs.state = obs.state * 50
+    out = policy.infer(obs)
+    assert out.actions.shape == (4, 10, 7)
+    assert out.actions.abs().max() <= 1.0
+    assert torch.isfinite(out.actions).all()
+    attention = policy.patch_attention(out)
+    patches = cfg.model.prefix.patches_per_view
+    n = cfg.model.anchors.num_anchors if cfg.model.anchors.enabled else 1
+    for view in cfg.model.prefix.views:
+        assert attention[view].shape == (4, n, patches)
+
+
+def test_prefix_kv_has_backbone_shape():
+    cfg = tiny_run_config("graft")
+    policy = GraftPolicy(cfg.model)
+    prefix = policy.encode(_obs(cfg, n=2, instruction="open the dish"))
+    pc = cfg.model.prefix
+    assert len(prefix.keys) == pc.depth
+    assert prefix.keys[0].shape == (2, pc.num_kv_heads, pc.num_tokens, pc.head_dim)
+    assert prefix.view_tokens["side"].shape == (2, pc.patches_per_view, pc.width)
+    assert prefix.context.shape == (2, pc.width)
+    # Image tokens and the 4 text tokens (BOS + 3 words) are attended; text padding is masked out.
+    assert prefix.pad_mask.sum(1).tolist() == [2 * pc.patches_per_view + 4] * 2
+
+
+def test_anchor_attention_is_a_distribution_and_weights_follow_eq_reweighting():
+    cfg = tiny_run_config("graft")
+    policy = GraftPolicy(cfg.model)
+    anchors = policy.condition(policy.encode(_obs(cfg)))
+    for view in cfg.model.prefix.views:
+        torch.testing.assert_close(
+            anchors.attention[view].sum(-1), torch.ones(3, cfg.model.anchors.num_anchors)
+        )
+        torch.testing.assert_close(anchors.weights[view].sum(-1), torch.ones(3))
+    n_tokens = len(cfg.model.prefix.views) * cfg.model.anchors.num_anchors
+    assert anchors.tokens.shape == (3, n_tokens, cfg.model.expert.width)
+
+
+def test_consistency_boundary_condition_is_identity_at_sigma_min():
+    cfg = tiny_run_config("rl-cp")
+    policy = GraftPolicy(cfg.model)
+    prefix = policy.encode(_obs(cfg))
+    x = torch.randn(3, 10, 7)
+    sigma = torch.full((3,), cfg.model.expert.sigma_min)
+    out, _ = policy.head.denoise(prefix, torch.zeros(3, 8), None, x, sigma)
+    torch.testing.assert_close(out, x)
+
+
+def test_consistency_sample_is_stochastic_and_seeded():
+    cfg = tiny_run_config("rl-cp")
+    policy = GraftPolicy(cfg.model)
+    obs = _obs(cfg, n=1)
+    prefix = policy.encode(obs)
+    a = policy.act(prefix, obs.state, generator=torch.Generator().manual_seed(1)).actions
+    b = policy.act(prefix, obs.state, generator=torch.Generator().manual_seed(1)).actions
+    c = policy.act(prefix, obs.state, generator=torch.Generator().manual_seed(2)).actions
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_twin_critics_are_independent():
+    cfg = tiny_run_config("graft")
+    critic = TwinCritic(cfg.model.critic, 64, 8, 10, 7)
+    q = critic(torch.randn(5, 64), torch.randn(5, 8), torch.rand(5, 10, 7))
+    assert q.shape == (2, 5)
+    assert not torch.allclose(q[0], q[1])
+
+
+def test_trainable_weights_round_trip_and_reject_mismatch():
+    cfg = tiny_run_config("graft")
+    torch.manual_seed(0)
+    a = GraftPolicy(cfg.model)
+    torch.manual_seed(1)
+    b = GraftPolicy(cfg.model)
+    b.load_trainable_state_dict(a.trainable_state_dict())
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        if not name.startswith("prefix."):
+            assert torch.equal(pa, pb), name
+    no_anchor = GraftPolicy(tiny_run_config("rl-cp").model)
+    with pytest.raises(ValueError, match="do not match"):
+        no_anchor.load_trainable_state_dict(a.trainable_state_dict())
+
+
+def test_wrong_image_size_is_a_clear_error():
+    cfg = tiny_run_config("graft")
+    policy = GraftPolicy(cfg.model)
+    obs = _obs(cfg)
+    obs.images["side"] = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
+    with pytest.raises(ValueError, match="expected images of shape"):
+        policy.encode(obs)
