@@ -1,0 +1,24 @@
+"""MuJoCo lab tasks behind the gymnasium API: the task registry, `make`, and the scripted experts."""
+
+from __future__ import annotations
+
+import os
+
+# Offscreen rendering needs its GL platform chosen before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from sim.base_task import GeomPose, LabTask, TaskConfig, config_from_kwargs  # noqa: E402
+from sim.experts import make_expert  # noqa: E402
+from sim.tasks.centrifuge_tube_load import CentrifugeTubeLoad  # noqa: E402
+
+TASKS: dict[str, type[LabTask]] = {task.name: task for task in (CentrifugeTubeLoad,)}
+
+
+def make(name: str, **config: object) -> LabTask:
+    """Build task `name` (a key of TASKS); keyword options are TaskConfig fields."""
+    if name not in TASKS:
+        raise KeyError(f"unknown task {name!r}; expected one of {sorted(TASKS)}")
+    return TASKS[name](config_from_kwargs(**config))
+
+
+__all__ = ["TASKS", "GeomPose", "LabTask", "TaskConfig", "make", "make_expert"]

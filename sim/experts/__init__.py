@@ -1,0 +1,19 @@
+"""Scripted experts, one per task, behind `make_expert(env)`."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from sim.experts.base import ScriptedExpert
+
+
+def make_expert(env: gym.Env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
+    """The scripted expert of `env`'s task. `noise` adds Gaussian noise (normalised units) to its actions."""
+    from sim.experts.centrifuge_tube_load import CentrifugeTubeLoadExpert
+
+    experts = {"centrifuge_tube_load": CentrifugeTubeLoadExpert}
+    task = env.unwrapped
+    return experts[task.name](task, noise=noise, seed=seed)
+
+
+__all__ = ["ScriptedExpert", "make_expert"]

@@ -1,0 +1,47 @@
+"""Shared machinery of the scripted experts: proportional moves towards TCP goals, action noise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.base_task import ROTATION_SCALE, TRANSLATION_SCALE, LabTask
+from sim.robot import DOWN_QUAT_WXYZ
+from sim.rotations import rotation_error
+
+OPEN, CLOSE = 1.0, -1.0
+
+
+class ScriptedExpert:
+    """A closed-loop, state-based expert. `act` reads the true simulator state, never its own history,
+    so it can take over from any mid-episode state."""
+
+    def __init__(self, env: LabTask, noise: float = 0.0, seed: int | None = None) -> None:
+        self.env = env
+        self.noise = noise  # std of Gaussian noise on the normalised translation/rotation actions
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: dict | None = None) -> np.ndarray:
+        action = self.plan()
+        if self.noise > 0:
+            action[:6] += self.rng.normal(0.0, self.noise, 6)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def plan(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def move(
+        self, goal_pos: np.ndarray, gripper: float, speed: float = 1.0, goal_quat_wxyz: np.ndarray = DOWN_QUAT_WXYZ
+    ) -> np.ndarray:
+        """Action that moves the TCP target towards `goal_pos` (at most `speed` of full scale per step)."""
+        delta = (np.asarray(goal_pos) - self.env.target_pos) / TRANSLATION_SCALE
+        norm = np.linalg.norm(delta)
+        if norm > speed:
+            delta *= speed / norm
+        rotation = rotation_error(goal_quat_wxyz, self.env.target_quat) / ROTATION_SCALE
+        return np.concatenate([delta, np.clip(rotation, -1, 1), [gripper]])
+
+    def tcp(self) -> np.ndarray:
+        return self.env.arm_state().tcp_pos_world
+
+    def xy_error(self, point: np.ndarray) -> float:
+        return float(np.linalg.norm(self.tcp()[:2] - np.asarray(point)[:2]))

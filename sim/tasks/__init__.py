@@ -1,0 +1,1 @@
+"""The four lab tasks, one per module."""
