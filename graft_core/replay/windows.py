@@ -51,16 +51,10 @@ def _check_episode(episode: EpisodeRecord) -> None:
             raise ValueError(f"episode {episode.episode_id!r}: {name} must be ({t},), got {shape}")
 
 
-def episode_windows(episode: EpisodeRecord, horizon: int, gamma: float) -> list[Window]:
-    """All valid windows of `episode`, in step order (see the module docstring for the end rules).
-
-    `gamma` is the per-window discount of the critic target; it is checked here but not applied,
-    because R_j is the plain sum of the rewards inside the window.
-    """
+def episode_windows(episode: EpisodeRecord, horizon: int) -> list[Window]:
+    """All valid windows of `episode`, in step order (see the module docstring for the end rules)."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
-    if not 0.0 < gamma <= 1.0:
-        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
     _check_episode(episode)
 
     t_len = episode.length

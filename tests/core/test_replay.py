@@ -77,7 +77,7 @@ def buffers(**kw) -> ReplayBuffers:
 
 def test_terminated_episode_keeps_padded_end_windows_without_bootstrap():
     ep = make_episode("term", 25, terminated=True, success=True)
-    ws = episode_windows(ep, H, 0.98)
+    ws = episode_windows(ep, H)
     assert len(ws) == 25  # one window per executed step
     assert [w.obs_key for w in ws] == [("term", j) for j in range(25)]
     # Full windows that end before the terminal step bootstrap; those reaching it do not.
@@ -95,24 +95,24 @@ def test_terminated_episode_keeps_padded_end_windows_without_bootstrap():
 
 def test_truncated_episode_drops_windows_past_the_end():
     ep = make_episode("trunc", 25, terminated=False)
-    ws = episode_windows(ep, H, 0.98)
+    ws = episode_windows(ep, H)
     assert len(ws) == 25 - H + 1
     assert ws[-1].obs_key == ("trunc", 15) and ws[-1].next_obs_key == ("trunc", 25)
     assert all(w.bootstrap == 1.0 for w in ws)
     np.testing.assert_array_equal(ws[-1].actions, ep.actions[15:25])
-    assert episode_windows(make_episode("short", H - 1, terminated=False), H, 0.98) == []
+    assert episode_windows(make_episode("short", H - 1, terminated=False), H) == []
 
 
 def test_window_return_is_undiscounted_sum_inside_window():
     ep = make_episode("r", 12, terminated=False)
     ep.rewards[[3, 5]] = 1.0
-    ws = episode_windows(ep, H, 0.5)
+    ws = episode_windows(ep, H)
     assert [w.ret for w in ws] == [2.0, 2.0, 2.0]
 
 
 def test_intervention_windows_go_to_demo_buffer_only_when_they_span_a_correction():
     ep = make_episode("int", 30, terminated=True, interventions=(12, 13))
-    ws = episode_windows(ep, H, 0.98)
+    ws = episode_windows(ep, H)
     flagged = [w.obs_key[1] for w in ws if w.has_intervention]
     assert flagged == list(range(3, 14))  # windows j with j <= 13 and j + H - 1 >= 12
     rb = buffers()
@@ -146,7 +146,7 @@ def test_demonstration_goes_to_demo_and_frames_are_batched():
 def test_proposal_keys_and_annotation_update_the_proposal_valid_set():
     rb = buffers()
     rb.add_demonstration(make_episode("d", 15, terminated=True, proposal_steps=(0, 4), demo=True))
-    ws = episode_windows(make_episode("d", 15, terminated=True, proposal_steps=(0, 4)), H, 0.98)
+    ws = episode_windows(make_episode("d", 15, terminated=True, proposal_steps=(0, 4)), H)
     assert [j for j, w in enumerate(ws) if w.proposal_key is not None] == [0, 4]
     assert ws[4].proposal_key == ("d", 4)
     assert rb.proposal_valid_demo_count == 2
