@@ -10,8 +10,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from sim.base_task import GeomPose, LabTask, TaskConfig, config_from_kwargs  # noqa: E402
 from sim.experts import make_expert  # noqa: E402
 from sim.tasks.centrifuge_tube_load import CentrifugeTubeLoad  # noqa: E402
+from sim.tasks.liquid_transfer import LiquidTransfer  # noqa: E402
+from sim.tasks.petri_dish_delid import PetriDishDelid  # noqa: E402
+from sim.tasks.pipette_tip_attach import PipetteTipAttach  # noqa: E402
 
-TASKS: dict[str, type[LabTask]] = {task.name: task for task in (CentrifugeTubeLoad,)}
+TASKS: dict[str, type[LabTask]] = {
+    task.name: task for task in (PetriDishDelid, CentrifugeTubeLoad, LiquidTransfer, PipetteTipAttach)
+}
 
 
 def make(name: str, **config: object) -> LabTask:

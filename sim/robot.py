@@ -15,6 +15,7 @@ from sim.rotations import quat_from_matrix
 ARM_JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
 FINGER_JOINTS = ("finger_left", "finger_right")
 FINGER_TRAVEL = 0.04  # m per finger: the jaw opens from 0 to 80 mm
+FINGER_SPEED_PER_STEP = 0.01  # m per finger per control step (0.1 m/s): a full close takes 4 steps
 TCP_SITE = "tcp"
 # Tool pointing straight down: a half-turn about the world y axis (about x drives j6 onto its limit).
 DOWN_QUAT_WXYZ = np.array([0.0, 0.0, 1.0, 0.0])
@@ -264,11 +265,16 @@ class ArmController:
         q_goal = self.ik.solve(tcp_pos, tcp_quat_wxyz, q_start)
         low, high = self.model.jnt_range[[self.model.joint(n).id for n in ARM_JOINTS]].T
         q_goal = np.clip(q_goal, low, high)
-        self.data.ctrl[self.finger_act_ids] = np.clip(finger_opening / 2, 0.0, FINGER_TRAVEL)
+        finger_start = self.data.ctrl[self.finger_act_ids].copy()
+        finger_goal = np.clip(finger_opening / 2, 0.0, FINGER_TRAVEL)
+        finger_goal = finger_start + np.clip(finger_goal - finger_start, -FINGER_SPEED_PER_STEP, FINGER_SPEED_PER_STEP)
         per_chunk = substeps // chunks
         for index in range(chunks):
-            # A ramp rather than a jump: smooth joint motion, so contacts stay gentle and tracking lag small.
-            self.data.ctrl[self.arm_act_ids] = q_start + (q_goal - q_start) * (index + 1) / chunks
+            # A ramp rather than a jump: smooth joint motion, so contacts stay gentle and tracking lag small;
+            # a fast-closing jaw would also tunnel through thin parts such as a lid rim.
+            fraction = (index + 1) / chunks
+            self.data.ctrl[self.arm_act_ids] = q_start + (q_goal - q_start) * fraction
+            self.data.ctrl[self.finger_act_ids] = finger_start + (finger_goal - finger_start) * fraction
             steps = per_chunk if index < chunks - 1 else substeps - per_chunk * (chunks - 1)
             mujoco.mj_step(self.model, self.data, nstep=steps)
         self.q_command = q_goal

@@ -10,8 +10,16 @@ from sim.experts.base import ScriptedExpert
 def make_expert(env: gym.Env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
     """The scripted expert of `env`'s task. `noise` adds Gaussian noise (normalised units) to its actions."""
     from sim.experts.centrifuge_tube_load import CentrifugeTubeLoadExpert
+    from sim.experts.liquid_transfer import LiquidTransferExpert
+    from sim.experts.petri_dish_delid import PetriDishDelidExpert
+    from sim.experts.pipette_tip_attach import PipetteTipAttachExpert
 
-    experts = {"centrifuge_tube_load": CentrifugeTubeLoadExpert}
+    experts = {
+        "petri_dish_delid": PetriDishDelidExpert,
+        "centrifuge_tube_load": CentrifugeTubeLoadExpert,
+        "liquid_transfer": LiquidTransferExpert,
+        "pipette_tip_attach": PipetteTipAttachExpert,
+    }
     task = env.unwrapped
     return experts[task.name](task, noise=noise, seed=seed)
 
