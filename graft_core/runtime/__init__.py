@@ -1,0 +1,1 @@
+"""The online-adaptation runtime: chunked actor, interventions, episode recording, learner thread."""

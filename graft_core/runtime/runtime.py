@@ -1,0 +1,178 @@
+"""Actor and learner in one process, per Algorithm 1: episodes in the caller's thread, learning in another.
+
+At each episode start the actor loads the newest published weights; each step an intervener (a person
+through the console, or the simulated human) may override the policy's action, and those steps carry
+h = 1; each finished episode is logged to MCAP, cut into windows and added to replay. An episode with
+any intervention never counts as an autonomous success.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from graft_core.episode_log import episode_log_path
+from graft_core.learner import Learner
+from graft_core.runtime.actor import ChunkActor
+from graft_core.runtime.interventions import Intervener
+from graft_core.runtime.learner_thread import LearnerThread
+from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics
+from graft_core.runtime.recorder import EpisodeRecorder
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    updates_per_env_step: float | None = None  # headless pacing: the actor waits for the learner (None: free)
+    learner_threads: int = 1  # torch threads of the learner thread
+    actor_threads: int = 1  # torch threads of the actor (the caller's thread)
+    realtime_hz: float | None = None  # console mode: hold the control loop to this rate
+
+
+class AdaptationRuntime:
+    def __init__(
+        self,
+        env: Any,
+        actor: ChunkActor,
+        learner: Learner,
+        run_dir: Path,
+        cfg: RuntimeConfig = RuntimeConfig(),
+        intervener: Intervener | None = None,
+        meta: dict | None = None,
+        first_episode: int = 0,
+        env_steps: int = 0,
+        wall_offset_s: float = 0.0,
+    ) -> None:
+        self.env, self.actor, self.learner, self.cfg = env, actor, learner, cfg
+        self.intervener, self.meta = intervener, meta or {}
+        self.run_dir = Path(run_dir)
+        self.log_dir = self.run_dir / "episodes"
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.metrics = RunMetrics(self.run_dir / "metrics.jsonl")
+        self.learner_thread = LearnerThread(learner, cfg.learner_threads)
+        self.episode_index, self.env_steps = first_episode, env_steps
+        self._start_time = time.monotonic() - wall_offset_s
+        self._learning_started_at: int | None = None
+        self._stop = threading.Event()
+        self._reset_request = threading.Event()
+
+    # ----- control -----------------------------------------------------------------------------------------
+    def start(self) -> None:
+        if not self.learner_thread.is_alive():
+            self.learner_thread.start()
+
+    def stop(self) -> None:
+        """End the run after the current step (the running episode is discarded, not logged)."""
+        self._stop.set()
+        self.learner_thread.stop()
+
+    def request_reset(self) -> None:
+        """End the current episode now; it is kept as truncated."""
+        self._reset_request.set()
+
+    @property
+    def wall_s(self) -> float:
+        return time.monotonic() - self._start_time
+
+    # ----- episodes ----------------------------------------------------------------------------------------
+    def run(self, max_env_steps: int | None = None, max_seconds: float | None = None, on_episode=None) -> list[dict]:
+        """Run episodes until a budget is spent (checked at episode boundaries) or `stop()`."""
+        torch.set_num_threads(self.cfg.actor_threads)
+        self.start()
+        rows = []
+        try:
+            while not self._stop.is_set():
+                if max_env_steps is not None and self.env_steps >= max_env_steps:
+                    break
+                if max_seconds is not None and self.wall_s >= max_seconds:
+                    break
+                row = self.run_episode(seed=int(self.meta.get("seed", 0)) * 100_003 + self.episode_index)
+                if row is None:
+                    break
+                rows.append(row)
+                if on_episode is not None:
+                    on_episode(row)
+        finally:
+            self.learner_thread.stop()
+        if self.learner_thread.error is not None:
+            raise RuntimeError("the learner thread failed") from self.learner_thread.error
+        return rows
+
+    def run_episode(self, seed: int) -> dict | None:
+        """One episode; returns its metrics row, or None if the run was stopped mid-episode."""
+        self.actor.load_latest(self.learner.publisher)
+        self.actor.reset()
+        if self.intervener is not None:
+            self.intervener.reset()
+        self._reset_request.clear()
+        obs, info = self.env.reset(seed=seed)
+        episode_id = f"ep{self.episode_index:06d}"
+        recorder = EpisodeRecorder(
+            episode_id, obs, episode_log_path(self.log_dir, self.episode_index), {**self.meta, "seed": seed}
+        )
+        terminated = truncated = False
+        period = None if self.cfg.realtime_hz is None else 1.0 / self.cfg.realtime_hz
+        next_tick = time.monotonic()
+        while not (terminated or truncated):
+            if self._stop.is_set() or self.learner_thread.error is not None:
+                recorder.discard()
+                return None
+            self._pace()
+            action, intervened = self._choose(obs)
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self.env_steps += 1
+            step_info = {
+                "policy_version": self.actor.policy_version,
+                "success": bool(info.get("success", False)),
+                "failure_mode": info.get("failure_mode"),
+            }
+            recorder.step(action, reward, intervened, obs, step_info)
+            if self._reset_request.is_set():
+                truncated = True
+            if period is not None:
+                next_tick += period
+                time.sleep(max(0.0, next_tick - time.monotonic()))
+        success = bool(info.get("success", False))
+        failure = None if success else info.get("failure_mode") or ("reset" if self._reset_request.is_set() else None)
+        record = recorder.finish(terminated, truncated, success, failure, {"policy_version": self.actor.policy_version})
+        self.learner.buffers.add_online_episode(record)
+        outcome = EpisodeOutcome(
+            episode=self.episode_index,
+            episode_id=episode_id,
+            env_steps=self.env_steps,
+            wall_s=self.wall_s,
+            length=record.length,
+            success=success,
+            autonomous_success=success and not record.interventions.any(),
+            intervened=bool(record.interventions.any()),
+            intervention_steps=int(record.interventions.sum()),
+            failure_mode=failure,
+            policy_version=self.actor.policy_version,
+            seed=seed,
+        )
+        self.episode_index += 1
+        return self.metrics.add_episode(outcome, self.learner_thread.stats())
+
+    def _choose(self, obs: dict) -> tuple[np.ndarray, bool]:
+        override = None if self.intervener is None else self.intervener.action(obs)
+        if override is not None:
+            self.actor.interrupt()
+            return np.asarray(override, dtype=np.float32), True
+        return self.actor.act(obs), False
+
+    def _pace(self) -> None:
+        """Headless runs keep a fixed ratio of learner updates to env steps once learning has started,
+        so the sim's faster-than-real-time stepping does not change how much the policy learns per step."""
+        ratio = self.cfg.updates_per_env_step
+        if ratio is None or not self.learner.ready():
+            return
+        if self._learning_started_at is None:
+            self._learning_started_at = self.env_steps
+        owed = ratio * (self.env_steps - self._learning_started_at)
+        while self.learner.iteration < owed and not self._stop.is_set() and self.learner_thread.is_alive():
+            time.sleep(0.001)

@@ -1,0 +1,95 @@
+"""Actor + learner threads on a toy environment: updates, publication, interventions, episode logs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+
+from graft_core.episode_log import load_episodes
+from graft_core.learner import Learner
+from graft_core.model.policy import GraftPolicy
+from graft_core.replay.buffer import ReplayBuffers
+from graft_core.runtime.actor import ChunkActor
+from graft_core.runtime.interventions import OverrideChannel, SimulatedHuman, check_action
+from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
+from graft_core.synthetic import synthetic_episode
+from tests.core.toy_env import ToyReachEnv
+from tests.tiny_config import tiny_run_config
+
+
+def _runtime(tmp_path, with_human=True, ratio=1.0):
+    cfg = tiny_run_config("graft")
+    torch.manual_seed(0)
+    learner_policy = GraftPolicy(cfg.model)
+    actor_policy = GraftPolicy(cfg.model)
+    actor_policy.load_state_dict(learner_policy.state_dict())
+    buffers = ReplayBuffers.from_run_config(cfg)
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        buffers.add_demonstration(
+            synthetic_episode(f"demo{i}", 12, cfg.model.prefix, rng, demonstration=True, proposal_every=2)
+        )
+    learner = Learner(learner_policy, buffers, cfg)
+    env = ToyReachEnv(image_size=cfg.model.prefix.image_size)
+    human = SimulatedHuman(env.recoverable, env.expert_action, handback_after=1) if with_human else None
+    actor = ChunkActor(actor_policy, execute_steps=5)
+    runtime = AdaptationRuntime(
+        env,
+        actor,
+        learner,
+        tmp_path,
+        RuntimeConfig(updates_per_env_step=ratio),
+        human,
+        meta={"task": "toy", "method": "graft"},
+    )
+    return runtime
+
+
+def test_short_run_learns_publishes_and_logs(tmp_path):
+    runtime = _runtime(tmp_path)
+    rows = runtime.run(max_env_steps=60)
+    assert runtime.learner.iteration > 0, "the learner never updated"
+    assert max(r["policy_version"] for r in rows) > 0, "the actor never used published weights"
+    records, errors = load_episodes(tmp_path / "episodes")
+    assert not errors and len(records) == len(rows)
+    # The simulated human drove exactly the steps where the task said recovery was unlikely: t = 3, 4, 5.
+    for record in records:
+        assert record.interventions.tolist()[:7] == [False, False, False, True, True, True, False][: record.length]
+    with open(sorted((tmp_path / "episodes").glob("*.mcap"))[0], "rb") as f:
+        topics = {channel.topic for channel in make_reader(f).get_summary().channels.values()}
+    assert {"/camera/side", "/camera/wrist", "/step", "/tf"} <= topics
+    # Intervention windows entered the demo buffer beside the demonstrations' windows.
+    demo_windows = sum(r.length for r in records if r.interventions.any())
+    assert runtime.learner.buffers.num_demo > 2 * 12
+    assert demo_windows > 0
+    assert (tmp_path / "metrics.jsonl").read_text().count("\n") == len(rows)
+
+
+def test_intervened_episodes_never_count_as_autonomous_success(tmp_path):
+    runtime = _runtime(tmp_path, ratio=None)
+    rows = runtime.run(max_env_steps=30)
+    for row in rows:
+        assert row["intervened"]
+        assert not row["autonomous_success"]
+
+
+def test_override_channel_allows_one_driver_and_validates_actions():
+    channel = OverrideChannel()
+    assert channel.action({}) is None
+    channel.take_over("alice")
+    with pytest.raises(PermissionError):
+        channel.take_over("bob")
+    with pytest.raises(PermissionError):
+        channel.command("bob", np.zeros(7))
+    channel.command("alice", np.array([0.5, 0, 0, 0, 0, 0, -1.0]))
+    assert channel.action({})[0] == 0.5
+    held = channel.action({})  # no new command: hold still, keep the gripper closed
+    assert held[:6].tolist() == [0.0] * 6 and held[6] == -1.0
+    channel.hand_back("alice")
+    assert channel.action({}) is None
+    with pytest.raises(ValueError, match="shape"):
+        check_action(np.zeros(6))
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        check_action(np.full(7, 2.0))
