@@ -282,6 +282,11 @@ class LabTask(gym.Env):
 
         return proposal_masks(self, noisy=noisy, rng=rng)
 
+    def proposal_names(self) -> list[str]:
+        """Names of the K proposal slots in order ("" for unused slots)."""
+        names = [name for name, _ in self.mask_parts()][: self.config.proposal_count]
+        return names + [""] * (self.config.proposal_count - len(names))
+
     @property
     def cameras(self) -> rendering.CameraRig:
         if self._cameras is None:

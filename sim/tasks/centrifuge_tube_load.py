@@ -36,8 +36,8 @@ class CentrifugeTubeLoad(LabTask):
     instruction = "Pick up the centrifuge tube and load it into the marked slot of the rotor."
     tool = "gripper"
     default_max_steps = 220
-    side_camera_pos = np.array([0.66, -0.30, 0.26])
-    side_camera_target = np.array([0.43, -0.01, 0.03])
+    side_camera_pos = np.array([0.64, -0.26, 0.24])
+    side_camera_target = np.array([0.43, -0.015, 0.02])
 
     def objects_xml(self) -> str:
         rack = plate_with_holes("source_rack", [0.0], 0.0085, 0.02, 0.02, RACK_HEIGHT, "0.35 0.55 0.8 1")

@@ -45,8 +45,8 @@ class LiquidTransfer(LabTask):
     tool = "pipette_tip"
     default_max_steps = 200
     workspace_z_min = 0.002
-    side_camera_pos = np.array([0.66, -0.30, 0.24])
-    side_camera_target = np.array([0.44, -0.005, 0.03])
+    side_camera_pos = np.array([0.62, -0.20, 0.30])
+    side_camera_target = np.array([0.445, -0.005, 0.0])
 
     def objects_xml(self) -> str:
         reservoir = plate_with_holes(
@@ -58,6 +58,19 @@ class LiquidTransfer(LabTask):
         rx, ry = RESERVOIR_NOMINAL
         px, py = PLATE_NOMINAL
         visual = dict(contype="0", conaffinity="0")
+        # An orange frame on the plate top marks the target well (its floor alone hides behind the walls).
+        edge, z = WELL_HALF + 0.0008, PLATE_HEIGHT + 0.0004
+        target_rim = "\n".join(
+            geom(f"target_well_rim{i}", "box", size, (*pos, z), rgba="1 0.5 0.05 1", **visual)
+            for i, (size, pos) in enumerate(
+                [
+                    ((edge, 0.0008, 0.0004), (0, edge)),
+                    ((edge, 0.0008, 0.0004), (0, -edge)),
+                    ((0.0008, edge, 0.0004), (edge, 0)),
+                    ((0.0008, edge, 0.0004), (-edge, 0)),
+                ]
+            )
+        )
         return f"""
 <body name="reservoir" pos="{rx} {ry} 0">
   {reservoir}
@@ -75,6 +88,7 @@ class LiquidTransfer(LabTask):
 <body name="well_plate" pos="{px} {py} 0">
   {plate}
   {geom("target_well_floor", "box", (WELL_HALF, WELL_HALF, 0.0003), (0, 0, 0.0003), rgba="1 0.5 0.05 1", **visual)}
+  {target_rim}
   {
             geom(
                 "target_liquid",
@@ -241,7 +255,7 @@ class LiquidTransfer(LabTask):
         return [
             ("tip", self.geoms_named("held_tip")),
             ("liquid_surface", np.array([self.source_liquid])),
-            ("target_well", np.array([self.model.geom("target_well_floor").id, self.target_liquid])),
+            ("target_well", np.concatenate([self.geoms_named("target_well"), [self.target_liquid]])),
         ]
 
     def _info(self, arm, clipped):  # type: ignore[override]

@@ -36,8 +36,8 @@ class PetriDishDelid(LabTask):
     instruction = "Remove the lid from the Petri dish and hold it above the dish."
     tool = "gripper"
     default_max_steps = 150
-    side_camera_pos = np.array([0.63, -0.24, 0.20])
-    side_camera_target = np.array([0.45, 0.0, 0.02])
+    side_camera_pos = np.array([0.60, -0.17, 0.17])
+    side_camera_target = np.array([0.45, 0.0, 0.012])
 
     def objects_xml(self) -> str:
         holder = plate_with_holes("holder", [0.0], HOLDER_HOLE_HALF, 0.035, 0.035, HOLDER_HEIGHT, "0.3 0.5 0.45 1")

@@ -41,8 +41,8 @@ class PipetteTipAttach(LabTask):
     tool = "pipette"
     default_max_steps = 150
     workspace_z_min = 0.02
-    side_camera_pos = np.array([0.63, -0.24, 0.22])
-    side_camera_target = np.array([0.45, 0.0, 0.035])
+    side_camera_pos = np.array([0.60, -0.16, 0.16])
+    side_camera_target = np.array([0.45, 0.0, 0.03])
 
     def objects_xml(self) -> str:
         offsets = [(index - (TIP_COUNT - 1) / 2) * TIP_SPACING for index in range(TIP_COUNT)]

@@ -1,0 +1,66 @@
+"""Scripted experts succeed, random actions do not, and the expert takes over mid-episode (slow tier)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sim
+
+TASK_NAMES = sorted(sim.TASKS)
+
+
+def _episode(env, policy, seed: int) -> dict:
+    obs, info = env.reset(seed=seed)
+    for _ in range(env.max_steps):
+        obs, reward, terminated, truncated, info = env.step(policy(obs))
+        if terminated or truncated:
+            assert reward == float(info["success"])
+            return info
+    raise AssertionError("episode neither terminated nor truncated")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_expert_succeeds_on_fixed_seeds(name: str) -> None:
+    env = sim.make(name, render=False)
+    expert = sim.make_expert(env)
+    results = [_episode(env, expert.act, seed)["success"] for seed in range(1000, 1020)]
+    assert sum(results) >= 19, results
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_random_actions_never_succeed(name: str) -> None:
+    env = sim.make(name, render=False)
+    rng = np.random.default_rng(0)
+    for seed in range(20):
+        info = _episode(env, lambda obs: rng.uniform(-1, 1, 7).astype(np.float32), seed)
+        assert not info["success"]
+        assert info["failure_mode"] is not None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_expert_takes_over_mid_episode(name: str) -> None:
+    env = sim.make(name, render=False)
+    rng = np.random.default_rng(1)
+    successes = 0
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        warmup = sim.make_expert(env, noise=0.6, seed=seed)
+        for _ in range(int(rng.integers(5, 20))):  # a shaky policy runs for a while
+            obs, _, terminated, truncated, _ = env.step(warmup.act(obs))
+        expert = sim.make_expert(env)  # the simulated human takes over from wherever the arm is
+        info = {"success": False}
+        while not (terminated or truncated):
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        successes += info["success"]
+    assert successes >= 4
+
+
+@pytest.mark.slow
+def test_noisy_expert_still_mostly_succeeds() -> None:
+    env = sim.make("centrifuge_tube_load", render=False)
+    expert = sim.make_expert(env, noise=0.2, seed=0)
+    assert sum(_episode(env, expert.act, seed)["success"] for seed in range(5)) >= 4

@@ -1,0 +1,171 @@
+"""Every lab task: spaces, determinism, randomisation bounds, limits, scene poses (fast tier)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sim
+from sim.base_task import FAILURE_MODES, WORKSPACE_HIGH
+
+TASK_NAMES = sorted(sim.TASKS)
+
+
+def test_registry_holds_the_four_paper_tasks() -> None:
+    assert set(TASK_NAMES) == {"petri_dish_delid", "centrifuge_tube_load", "liquid_transfer", "pipette_tip_attach"}
+    with pytest.raises(KeyError):
+        sim.make("no_such_task")
+    with pytest.raises(TypeError):
+        sim.make("liquid_transfer", no_such_option=1)
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_reset_and_step_shapes_and_dtypes(name: str) -> None:
+    env = sim.make(name)
+    obs, info = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+    assert set(obs["images"]) == {"side", "wrist"}
+    for image in obs["images"].values():
+        assert image.shape == (128, 128, 3) and image.dtype == np.uint8
+        assert image.std() > 1.0  # a real picture, not a blank frame
+    assert obs["state"].shape == (8,) and obs["state"].dtype == np.float32
+    assert np.all(np.isfinite(obs["state"]))
+    assert np.isclose(np.linalg.norm(obs["state"][3:7]), 1.0, atol=1e-4)
+    assert isinstance(obs["instruction"], str) and obs["instruction"]
+    assert env.observation_space["state"].contains(obs["state"])
+    assert reward in (0.0, 1.0) and isinstance(terminated, bool) and isinstance(truncated, bool)
+    for key in ("success", "failure_mode", "clipped", "shaped", "object_positions", "recoverable"):
+        assert key in info
+    assert all(np.isfinite(value) for value in info["shaped"].values())
+    assert all(np.all(np.isfinite(pos)) and pos.shape == (3,) for pos in info["object_positions"].values())
+    assert info["failure_mode"] is None or info["failure_mode"] in FAILURE_MODES
+    env.close()
+
+
+def test_image_size_is_configurable() -> None:
+    env = sim.make("centrifuge_tube_load", image_size=96, patch_size=16)
+    obs, _ = env.reset(seed=0)
+    assert obs["images"]["wrist"].shape == (96, 96, 3)
+    masks, valid = env.proposal_masks()
+    assert masks.shape == (2, 4, 36) and valid.shape == (2, 4)
+    with pytest.raises(ValueError):
+        sim.make("centrifuge_tube_load", image_size=100, patch_size=16)
+
+
+def _rollout(name: str, seed: int, steps: int) -> list[np.ndarray]:
+    env = sim.make(name, render=False)
+    obs, _ = env.reset(seed=seed)
+    expert = sim.make_expert(env, noise=0.3, seed=seed)
+    states = [obs["state"]]
+    for _ in range(steps):
+        obs, _, terminated, truncated, _ = env.step(expert.act(obs))
+        states.append(obs["state"])
+        if terminated or truncated:
+            break
+    return states
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_same_seed_gives_the_same_episode(name: str) -> None:
+    first, second = _rollout(name, 7, 20), _rollout(name, 7, 20)
+    assert len(first) == len(second)
+    np.testing.assert_array_equal(np.stack(first), np.stack(second))
+    other = _rollout(name, 8, 20)
+    assert not np.array_equal(np.stack(first[:5]), np.stack(other[:5])) or len(first) != len(other)
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_randomisation_stays_within_30_mm(name: str) -> None:
+    env = sim.make(name, render=False)
+    _, nominal = env.reset(seed=0)
+    offsets = []
+    for seed in range(12):
+        _, info = env.reset(seed=seed)
+        for offset in info["object_offsets"].values():
+            assert np.all(np.abs(offset) <= 0.03)
+            offsets.append(offset)
+        # Objects sit at nominal + offset: nothing drifts more than the offset plus settling.
+        env_nominal = {key: value - _group_offset(info, key) for key, value in info["object_positions"].items()}
+        for key, pos in env_nominal.items():
+            assert np.linalg.norm(pos[:2] - _nominal_positions(name)[key][:2]) < 0.003, key
+    spread = np.ptp(np.stack(offsets), axis=0)
+    assert np.all(spread > 0.02)  # the perturbation is really used
+
+
+_NOMINALS: dict[str, dict[str, np.ndarray]] = {}
+
+
+def _nominal_positions(name: str) -> dict[str, np.ndarray]:
+    if name not in _NOMINALS:
+        env = sim.make(name, render=False, randomize_range=0.0)
+        _, info = env.reset(seed=0)
+        _NOMINALS[name] = info["object_positions"]
+    return _NOMINALS[name]
+
+
+def _group_offset(info: dict, key: str) -> np.ndarray:
+    """The planar offset of the group that object `key` belongs to (the arm's TCP/nozzle has none)."""
+    groups = {
+        "tube": "source_rack",
+        "tube_top": "source_rack",
+        "source_rack": "source_rack",
+        "slot": "rotor",
+        "lid": "dish_holder",
+        "dish": "dish_holder",
+        "holder": "dish_holder",
+        "reservoir": "reservoir",
+        "liquid_surface": "reservoir",
+        "target_well": "well_plate",
+        "tip0": "tip_rack",
+        "tip1": "tip_rack",
+        "tip2": "tip_rack",
+        "tip_rack": "tip_rack",
+    }
+    offset = info["object_offsets"].get(groups.get(key, ""), np.zeros(2))
+    return np.array([offset[0], offset[1], 0.0])
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_actions_outside_limits_are_clipped_and_reported(name: str) -> None:
+    env = sim.make(name, render=False)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([5, 0, 0, 0, 0, 0, 0], np.float32))
+    assert info["clipped"]
+    for _ in range(30):
+        obs, _, terminated, truncated, info = env.step(np.array([0, 0, 1, 0, 0, 0, 1], np.float32))
+        if terminated or truncated:
+            break
+    assert info["clipped"]
+    assert obs["state"][2] <= WORKSPACE_HIGH[2] + 0.002
+    for _ in range(10):  # tilting past the limit is refused, not a crash
+        obs, _, _, _, info = env.step(np.array([0, 0, 0, 1, 0, 0, 1], np.float32))
+    assert info["clipped"]
+    with pytest.raises(ValueError):
+        env.step(np.full(7, np.nan))
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_scene_geoms_describe_a_moving_arm(name: str) -> None:
+    env = sim.make(name, render=False)
+    env.reset(seed=0)
+    before = {pose.name: pose for pose in env.scene_geoms()}
+    joints_before = env.joint_positions()
+    for _ in range(5):
+        env.step(np.array([0.5, 0.5, -0.5, 0, 0, 0.2, 1], np.float32))
+    after = {pose.name: pose for pose in env.scene_geoms()}
+    assert {"table", "hand_palm", "finger_left_pad", "upper_arm_link"} <= set(after)
+    palm = after["hand_palm"]
+    assert palm.kind == "box" and len(palm.size) == 3 and len(palm.rgba) == 4 and len(palm.quat_wxyz) == 4
+    assert np.linalg.norm(np.subtract(palm.pos_world, before["hand_palm"].pos_world)) > 0.01
+    moved = [n for n, q in env.joint_positions().items() if abs(q - joints_before[n]) > 1e-3]
+    assert len(moved) >= 3
+    assert "hand" in env.body_poses()
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_recoverable_is_a_judgement(name: str) -> None:
+    env = sim.make(name, render=False)
+    env.reset(seed=0)
+    assert env.recoverable() is True
