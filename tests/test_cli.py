@@ -1,0 +1,30 @@
+"""The `graft` command line: every command and benchmark has --help, and bad input is a clear error."""
+
+from __future__ import annotations
+
+import pytest
+
+from console.cli import build_parser, main
+
+
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["bench", "--help"], ["bench", "learner", "--help"], ["bench", "actor", "--help"]]
+)
+def test_help_exits_cleanly(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 0
+    assert "usage: graft" in capsys.readouterr().out
+
+
+def test_unknown_command_is_an_error(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["teleport"])
+    assert exit_info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_bench_learner_defaults_match_the_paper_setup():
+    args = build_parser().parse_args(["bench", "learner"])
+    assert args.batch_size == 64 and args.threads == 2
+    assert callable(args.handler)
