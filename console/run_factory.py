@@ -1,0 +1,138 @@
+"""Builds one adaptation run (sim task + method + prior + demonstrations) for `graft train` and the console.
+
+A run lives in a folder: `run.json` (the spec), `episodes/` (one MCAP log per episode), `metrics.jsonl`
+and `checkpoints/`. Resuming rebuilds replay from the demonstrations and the run's own episode logs,
+so nothing is lost or counted twice.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import sim
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
+from graft_core.config import RunConfig, method_config
+from graft_core.episode_log import load_episodes
+from graft_core.learner import Learner
+from graft_core.replay.buffer import ReplayBuffers
+from graft_core.runtime.actor import ChunkActor
+from graft_core.runtime.interventions import FirstOf, OverrideChannel, SimulatedHuman
+from graft_core.runtime.metrics import EpisodeOutcome, read_metrics
+from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
+
+# Actions executed per chunk before replanning: the paper's pipette task replans every three.
+EXECUTE_STEPS = {"pipette_tip_attach": 3}
+DEFAULT_EXECUTE_STEPS = 10
+DEFAULT_TASK = "centrifuge_tube_load"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a run is: everything needed to build it again on resume."""
+
+    task: str = DEFAULT_TASK
+    method: str = "graft"
+    seed: int = 0
+    prior_dir: str = str(DEFAULT_PRIOR_DIR)
+    demos_dir: str | None = None  # MCAP demonstrations; None: the run records its own under run_dir/demos
+    num_demos: int = 10
+    simulated_human: bool = True  # headless runs: the scripted expert steps in when recovery is unlikely
+    updates_per_env_step: float | None = None  # headless pacing of learner updates to env steps
+    realtime_hz: float | None = None  # console: hold the control loop at this rate
+    learner_threads: int = 1
+    overrides: dict = field(default_factory=dict)  # run-config tweaks, e.g. {"replay": {"batch_size": 32}}
+
+
+@dataclass
+class Run:
+    spec: RunSpec
+    run_dir: Path
+    env: sim.LabTask
+    runtime: AdaptationRuntime
+    channel: OverrideChannel
+    human: SimulatedHuman | None
+    config: RunConfig
+
+
+def run_config_for(spec: RunSpec) -> RunConfig:
+    cfg = dataclasses.replace(method_config(spec.method), seed=spec.seed)
+    for section, values in spec.overrides.items():
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
+    return cfg
+
+
+def demonstrations(spec: RunSpec, run_dir: Path, image_size: int) -> list:
+    """The run's demonstration EpisodeRecords, recording them with the scripted expert if needed."""
+    demos_dir = Path(spec.demos_dir) if spec.demos_dir else run_dir / "demos"
+    records, errors = load_episodes(demos_dir) if demos_dir.exists() else ([], [])
+    if errors:
+        raise RuntimeError("unreadable demonstrations: " + "; ".join(str(e) for e in errors))
+    if len(records) < spec.num_demos:
+        if spec.demos_dir:
+            raise RuntimeError(f"{demos_dir} holds {len(records)} demonstrations, the run needs {spec.num_demos}")
+        from console.demo_recorder import record_demos
+
+        record_demos(spec.task, spec.num_demos, demos_dir, seed=10_000 + spec.seed, image_size=image_size)
+        records, _ = load_episodes(demos_dir)
+    return records[: spec.num_demos]
+
+
+def build_run(spec: RunSpec, run_dir: Path) -> Run:
+    """Build (or, when run_dir already has episodes, resume) a run."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    spec_path = run_dir / "run.json"
+    if spec_path.exists():
+        saved = RunSpec(**json.loads(spec_path.read_text()))
+        if saved != spec:
+            raise ValueError(f"{spec_path} describes a different run ({saved}); resume it with its own settings")
+    else:
+        spec_path.write_text(json.dumps(dataclasses.asdict(spec), indent=2))
+    cfg = run_config_for(spec)
+    policy = policy_from_prior(spec.prior_dir, spec.method)
+    cfg = dataclasses.replace(cfg, model=policy.cfg)
+    image_size = policy.cfg.prefix.image_size
+    env = sim.make(spec.task, image_size=image_size, patch_size=policy.cfg.prefix.patch_size)
+
+    buffers = ReplayBuffers.from_run_config(cfg)
+    for record in demonstrations(spec, run_dir, image_size):
+        buffers.add_demonstration(record)
+    episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
+    if errors:
+        raise RuntimeError("unreadable episode logs: " + "; ".join(str(e) for e in errors))
+    for record in episodes:
+        buffers.add_online_episode(record)
+
+    learner = Learner(policy, buffers, cfg)
+    actor = ChunkActor(copy.deepcopy(policy), EXECUTE_STEPS.get(spec.task, DEFAULT_EXECUTE_STEPS), seed=spec.seed)
+    channel = OverrideChannel()
+    human = None
+    if spec.simulated_human:
+        expert = sim.make_expert(env, noise=0.0, seed=spec.seed)
+        human = SimulatedHuman(env.recoverable, expert.act)
+    intervener = FirstOf(channel, human) if human is not None else channel
+    rows = read_metrics(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
+    runtime = AdaptationRuntime(
+        env,
+        actor,
+        learner,
+        run_dir,
+        RuntimeConfig(spec.updates_per_env_step, spec.learner_threads, 1, spec.realtime_hz),
+        intervener,
+        meta={"task": spec.task, "method": spec.method, "seed": spec.seed},
+        first_episode=len(episodes),
+        env_steps=sum(r.length for r in episodes),
+        wall_offset_s=rows[-1]["wall_s"] if rows else 0.0,
+    )
+    for row in rows[-10:]:
+        runtime.metrics.window.append(_outcome(row))
+    return Run(spec, run_dir, env, runtime, channel, human, cfg)
+
+
+def _outcome(row: dict) -> EpisodeOutcome:
+    names = {f.name for f in dataclasses.fields(EpisodeOutcome)}
+    return EpisodeOutcome(**{k: v for k, v in row.items() if k in names})
