@@ -9,6 +9,7 @@ Dimension legend: B batch, C critics, H horizon, A action dim, d prefix width.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -123,9 +124,7 @@ class Learner:
         with torch.no_grad():
             next_actions = self.policy.act(prefix_next, state_next, generator=self.noise).actions  # (B, H, A)
             next_q = self.critic_target(prefix_next.context, state_next, next_actions)  # (C, B)
-            target = losses.critic_target(
-                batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma
-            )  # (B,)
+            target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
         q = self.critic(prefix_s.context, state_s, batch.actions)  # (C, B)
         loss, info = losses.critic_loss(q, target)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -140,9 +139,7 @@ class Learner:
         anchors = self.policy.condition(prefix_s)
         out = self.policy.act(prefix_s, state_s, anchors=anchors, generator=self.noise)
         tokens = None if anchors is None else anchors.tokens
-        gen_loss, gen_info = self.policy.head.generative_loss(
-            prefix_s, state_s, tokens, batch.actions, self.noise
-        )
+        gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
         q_pi = self.critic(prefix_s.context, state_s, out.actions)  # (C, B)
         self.critic.requires_grad_(True)
@@ -172,3 +169,31 @@ class Learner:
 
     def publish(self) -> None:
         self.publisher.publish(self.policy.trainable_state_dict(), version=self.iteration)
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue learning exactly: weights, targets, optimisers, counters, RNGs.
+
+        A deep copy, so later updates do not reach a state taken for a checkpoint.
+        """
+        return copy.deepcopy(
+            {
+                "iteration": self.iteration,
+                "policy": self.policy.trainable_state_dict(),
+                "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(),
+                "noise_rng": self.noise.get_state(),
+                "sampling_rng": self.sampling.bit_generator.state,
+            }
+        )
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_trainable_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.noise.set_state(state["noise_rng"])
+        self.sampling.bit_generator.state = state["sampling_rng"]
+        self.iteration = int(state["iteration"])

@@ -20,9 +20,7 @@ def _buffers(cfg, seed=0, online_episodes=2):
     buffers = ReplayBuffers.from_run_config(cfg)
     pc = cfg.model.prefix
     for i in range(2):
-        buffers.add_demonstration(
-            synthetic_episode(f"d{i}", 12, pc, rng, demonstration=True, proposal_every=3)
-        )
+        buffers.add_demonstration(synthetic_episode(f"d{i}", 12, pc, rng, demonstration=True, proposal_every=3))
     for i in range(online_episodes):
         buffers.add_online_episode(
             synthetic_episode(f"o{i}", 12, pc, rng, success=i % 2 == 0, intervention_steps=(2, 5))
@@ -55,9 +53,7 @@ def test_updates_change_only_trainable_parameters(method):
     for name, value in learner.policy.prefix.state_dict().items():
         assert torch.equal(value, prefix_before[name]), f"prefix weight {name} changed"
     assert all(p.grad is None for p in learner.policy.prefix.parameters())
-    changed = [
-        k for k, v in learner.policy.trainable_state_dict().items() if not torch.equal(v, trainable_before[k])
-    ]
+    changed = [k for k, v in learner.policy.trainable_state_dict().items() if not torch.equal(v, trainable_before[k])]
     assert changed, "no trainable weight moved"
     assert any(not torch.equal(a, b) for a, b in zip(critic_before, learner.critic.parameters(), strict=True))
 
@@ -67,9 +63,7 @@ def test_cache_on_equals_cache_off(method):
     base = tiny_run_config(method)
     results = []
     for enabled in (False, True):
-        cfg = dataclasses.replace(
-            base, cache=dataclasses.replace(base.cache, enabled=enabled, storage_dtype="float32")
-        )
+        cfg = dataclasses.replace(base, cache=dataclasses.replace(base.cache, enabled=enabled, storage_dtype="float32"))
         learner = _learner(cfg, seed=3)
         for _ in range(4):
             learner.step()
@@ -121,3 +115,17 @@ def test_grounding_runs_every_g_iterations():
     assert "ground/total" in second.metrics
     no_anchor = _learner(tiny_run_config("rl-cp"))
     assert not any(k.startswith("ground/") for k in [*no_anchor.step().metrics, *no_anchor.step().metrics])
+
+
+def test_state_dict_resumes_exactly():
+    cfg = tiny_run_config("graft")
+    a = _learner(cfg, seed=5)
+    a.step()
+    saved = a.state_dict()
+    a.step()
+    b = _learner(cfg, seed=5)
+    b.load_state_dict(saved)
+    assert b.iteration == 1
+    b.step()
+    for name, value in a.policy.trainable_state_dict().items():
+        torch.testing.assert_close(b.policy.trainable_state_dict()[name], value, atol=1e-6, rtol=0)
