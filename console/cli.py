@@ -7,7 +7,11 @@ import importlib
 from collections.abc import Sequence
 
 # Each module registers its own subcommands; `bench` gathers the benchmarks of every family.
-COMMAND_MODULES = ("console.commands.bench", "console.commands.sim_commands")
+COMMAND_MODULES = (
+    "console.commands.bench",
+    "console.commands.sim_commands",
+    "console.commands.train",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,6 +10,7 @@ Dimension legend: B batch, C critics, H horizon, A action dim, d prefix width.
 from __future__ import annotations
 
 import copy
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -77,6 +78,7 @@ class Learner:
         self.noise = torch.Generator(device=device).manual_seed(cfg.seed)  # head noise
         self.sampling = np.random.default_rng(cfg.seed)  # replay draws
         self.iteration = 0
+        self._lock = threading.Lock()  # a checkpoint never sees a half-finished iteration
         self.grounding_on = policy.anchors is not None and cfg.grounding.objective != "none"
 
     def ready(self) -> bool:
@@ -92,6 +94,10 @@ class Learner:
 
     def step(self) -> LearnerStats:
         """One iteration of Algorithm 1. Call only when `ready()`."""
+        with self._lock:
+            return self._step()
+
+    def _step(self) -> LearnerStats:
         start = time.perf_counter()
         cfg = self.cfg
         self.policy.train()
@@ -175,6 +181,10 @@ class Learner:
 
         A deep copy, so later updates do not reach a state taken for a checkpoint.
         """
+        with self._lock:
+            return self._state_dict()
+
+    def _state_dict(self) -> dict:
         return copy.deepcopy(
             {
                 "iteration": self.iteration,
@@ -189,6 +199,10 @@ class Learner:
         )
 
     def load_state_dict(self, state: dict) -> None:
+        with self._lock:
+            self._load_state_dict(state)
+
+    def _load_state_dict(self, state: dict) -> None:
         self.policy.load_trainable_state_dict(state["policy"])
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])

@@ -1,0 +1,61 @@
+"""`graft train`: online adaptation of the prior on a sim task, headless, with the simulated human."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from graft_core.config import METHODS
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train", help="adapt the pretrained prior online on a sim task (headless)")
+    parser.add_argument("--task", default=None, help="sim task (default: centrifuge_tube_load)")
+    parser.add_argument("--method", choices=sorted(METHODS), default="graft")
+    budget = parser.add_argument_group("budget (at least one, unless resuming)")
+    budget.add_argument("--budget-steps", type=int, default=None, help="env steps (27000 = 45 min at 10 Hz)")
+    budget.add_argument("--budget-minutes", type=float, default=None, help="wall-clock minutes of this run")
+    parser.add_argument("--run-dir", type=Path, default=None, help="run folder (default: runs/<task>-<method>-s<seed>)")
+    parser.add_argument("--resume", type=Path, default=None, metavar="RUN", help="continue the run in this folder")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--demos", type=Path, default=None, help="folder of MCAP demonstrations (default: record 10)")
+    parser.add_argument("--prior", type=Path, default=None, help="prior checkpoint folder (default: the shipped prior)")
+    parser.add_argument("--updates-per-step", type=float, default=None, help="learner updates per env step (pacing)")
+    parser.add_argument("--no-human", action="store_true", help="no simulated human interventions")
+    parser.add_argument("--learner-threads", type=int, default=1, help="torch threads of the learner thread")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.run_factory import DEFAULT_TASK, RunSpec
+    from console.training import Budget, open_run, train
+
+    if args.resume is not None:
+        run_, budget = open_run(args.resume)
+    else:
+        if args.budget_steps is None and args.budget_minutes is None:
+            raise SystemExit("graft train: give --budget-steps and/or --budget-minutes (or --resume RUN)")
+        task = args.task or DEFAULT_TASK
+        spec_kwargs = {
+            "task": task,
+            "method": args.method,
+            "seed": args.seed,
+            "simulated_human": not args.no_human,
+            "updates_per_env_step": args.updates_per_step,
+            "learner_threads": args.learner_threads,
+        }
+        if args.demos is not None:
+            spec_kwargs["demos_dir"] = str(args.demos)
+        if args.prior is not None:
+            spec_kwargs["prior_dir"] = str(args.prior)
+        run_dir = args.run_dir or Path("runs") / f"{task}-{args.method}-s{args.seed}"
+        run_, budget = open_run(run_dir, RunSpec(**spec_kwargs), Budget(args.budget_steps, args.budget_minutes))
+    start = time.monotonic()
+    rows = train(run_, budget)
+    metrics = run_.runtime.metrics.rolling()
+    print(
+        f"{len(rows)} episodes in {time.monotonic() - start:.0f} s; rolling success {metrics['rolling_success']:.2f}, "
+        f"intervention rate {metrics['intervention_rate']:.2f}; logs in {run_.run_dir}"
+    )
+    return 0

@@ -1,0 +1,101 @@
+"""Headless training: one run to its budget with a live progress bar, checkpoints and resume.
+
+The learner checkpoint (`checkpoints/learner.pt`) is written atomically after every episode; the
+episode logs are the record of experience. On resume, replay is rebuilt from the demonstrations and
+every finished episode log, and the learner continues from its checkpoint, so no episode is lost or
+counted twice (an episode cut by a crash never reached a finished log and is simply run again).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from console.run_factory import Run, RunSpec, build_run
+
+LEARNER_CHECKPOINT = "checkpoints/learner.pt"
+BUDGET_FILE = "budget.json"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Env steps (27,000 = the paper's 45 minutes at 10 Hz) and/or wall-clock minutes of this run."""
+
+    env_steps: int | None = None
+    minutes: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.env_steps is None and self.minutes is None:
+            raise ValueError("give a budget: env steps, minutes, or both")
+
+
+def save_learner(run: Run) -> Path:
+    path = run.run_dir / LEARNER_CHECKPOINT
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = run.runtime.learner.state_dict()
+    state["episodes"] = run.runtime.episode_index
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_learner(run: Run) -> bool:
+    path = run.run_dir / LEARNER_CHECKPOINT
+    if not path.exists():
+        return False
+    state = torch.load(path, weights_only=False)
+    run.runtime.learner.load_state_dict(state)
+    run.runtime.learner.publish()  # the actor starts from the resumed weights
+    return True
+
+
+def open_run(run_dir: Path, spec: RunSpec | None = None, budget: Budget | None = None) -> tuple[Run, Budget]:
+    """A new run (spec and budget given) or the resumption of `run_dir` (both read back from it)."""
+    run_dir = Path(run_dir)
+    budget_path = run_dir / BUDGET_FILE
+    if spec is None:
+        if not (run_dir / "run.json").exists():
+            raise FileNotFoundError(f"{run_dir} is not a run folder (no run.json)")
+        spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
+        budget = Budget(**json.loads(budget_path.read_text()))
+    run = build_run(spec, run_dir)
+    if budget is None:
+        raise ValueError("a new run needs a budget")
+    budget_path.write_text(json.dumps(dataclasses.asdict(budget)))
+    load_learner(run)
+    return run, budget
+
+
+def train(run: Run, budget: Budget, progress: bool = True) -> list[dict]:
+    """Run episodes until the budget is spent; returns this invocation's episode rows."""
+    runtime = run.runtime
+    bar = tqdm(total=budget.env_steps, initial=runtime.env_steps, unit="step", disable=not progress, dynamic_ncols=True)
+    bar.set_description(f"{run.spec.method} on {run.spec.task}")
+
+    def on_episode(row: dict) -> None:
+        save_learner(run)
+        bar.update(row["env_steps"] - bar.n)
+        learner = row["learner"]
+        bar.set_postfix(
+            ep=row["episode"],
+            success10=f"{row['rolling_success']:.2f}",
+            interv10=f"{row['intervention_rate']:.2f}",
+            length=f"{row['episode_length']:.0f}",
+            updates=int(learner.get("iteration", 0)),
+            version=row["policy_version"],
+        )
+
+    max_seconds = None if budget.minutes is None else budget.minutes * 60.0
+    try:
+        rows = runtime.run(max_env_steps=budget.env_steps, max_seconds=max_seconds, on_episode=on_episode)
+    finally:
+        bar.close()
+    save_learner(run)
+    return rows
