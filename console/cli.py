@@ -11,6 +11,7 @@ COMMAND_MODULES = (
     "console.commands.bench",
     "console.commands.sim_commands",
     "console.commands.train",
+    "console.commands.export_eval",
 )
 
 

@@ -1,0 +1,70 @@
+"""`graft export` (the deployable policy of a run) and `graft eval` (a frozen policy on a sim task)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    export = subparsers.add_parser("export", help="write a run's deployable policy (no critics, no masks)")
+    export.add_argument("run", type=Path, help="run folder (with run.json and checkpoints/learner.pt)")
+    export.add_argument("--out", type=Path, required=True, help="folder to write the policy to")
+    export.set_defaults(handler=run_export)
+
+    evaluate = subparsers.add_parser("eval", help="evaluate an exported policy (or the prior) on a sim task")
+    evaluate.add_argument("policy", type=Path, help="exported policy folder, or a prior folder with --method")
+    evaluate.add_argument("--task", required=True)
+    evaluate.add_argument("--episodes", type=int, default=50)
+    evaluate.add_argument("--method", default=None, help="when POLICY is a prior: which method's policy to build")
+    evaluate.add_argument("--seed", type=int, default=1_000_000, help="first evaluation seed (training uses others)")
+    evaluate.add_argument("--out", type=Path, default=None, help="also write the result as JSON")
+    evaluate.set_defaults(handler=run_eval)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    import torch
+
+    from console.run_factory import RunSpec
+    from console.training import LEARNER_CHECKPOINT
+    from graft_core.checkpoint import policy_from_prior
+    from graft_core.deploy import export_policy
+
+    spec = RunSpec(**json.loads((args.run / "run.json").read_text()))
+    policy = policy_from_prior(spec.prior_dir, spec.method)
+    state = torch.load(args.run / LEARNER_CHECKPOINT, weights_only=False)
+    policy.load_trainable_state_dict(state["policy"])
+    meta = {"run": str(args.run), "learner_iteration": int(state["iteration"]), **dataclasses.asdict(spec)}
+    export_policy(policy, args.out, meta)
+    print(f"exported {spec.method} policy (learner iteration {state['iteration']}) to {args.out}")
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from console.evaluation import evaluate
+    from graft_core.checkpoint import policy_from_prior, read_config
+    from graft_core.deploy import load_policy
+
+    if read_config(args.policy).get("kind") == "prior":
+        policy = policy_from_prior(args.policy, args.method or "graft").eval()
+    else:
+        policy = load_policy(args.policy)
+    bar = tqdm(total=args.episodes, unit="episode")
+
+    def progress(done: int, result) -> None:
+        bar.update(1)
+        bar.set_postfix(success=f"{result.successes}/{done}")
+
+    result = evaluate(policy, args.task, args.episodes, args.seed, progress)
+    bar.close()
+    print(f"{args.task}: {result.successes}/{result.episodes} successes ({100 * result.success_rate:.1f}%)")
+    print(f"failure modes: {result.failure_modes}")
+    for view, share in result.grounding.items():
+        print(f"grounding {view}: {share:.3f} of attention inside proposals (chance {result.chance[view]:.3f})")
+    if args.out is not None:
+        args.out.write_text(json.dumps({**dataclasses.asdict(result), "success_rate": result.success_rate}, indent=2))
+    return 0

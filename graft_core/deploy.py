@@ -1,0 +1,38 @@
+"""The deployable policy: frozen prefix, anchors and action head, with nothing of training beside it.
+
+This is the paper's deployment boundary: no critics, no proposal masks or generators, no grounding
+losses. An exported folder is a checkpoint of kind "policy" (safetensors + config.json).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from graft_core.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    load_state_checked,
+    read_checkpoint,
+    save_checkpoint,
+)
+from graft_core.model.policy import GraftPolicy
+
+POLICY_KIND = "policy"
+
+
+def export_policy(policy: GraftPolicy, out_dir: str | Path, meta: dict | None = None) -> Path:
+    """Write the policy's full weights (prefix included) and config to `out_dir`."""
+    return save_checkpoint(out_dir, policy.state_dict(), policy.cfg, POLICY_KIND, meta)
+
+
+def load_policy(directory: str | Path) -> GraftPolicy:
+    """A deployed policy folder back into a GraftPolicy (eval mode)."""
+    state, cfg, config = read_checkpoint(directory)
+    if config.get("kind") != POLICY_KIND:
+        raise CheckpointError(
+            Path(directory) / CONFIG_FILE, f"expected a {POLICY_KIND!r} checkpoint, got {config.get('kind')!r}"
+        )
+    policy = GraftPolicy(cfg)
+    load_state_checked(policy, state, Path(directory) / WEIGHTS_FILE)
+    return policy.eval()
