@@ -21,8 +21,9 @@ TCP_SITE = "tcp"
 DOWN_QUAT_WXYZ = np.array([0.0, 0.0, 1.0, 0.0])
 HOME_TCP_POS = np.array([0.42, 0.0, 0.22])
 
-# Collision bits. Arm geoms (2) touch the world and objects (1) but not each other; tips and the
-# pipette nozzle share no bit, so the nozzle can enter a tip and the task decides what happens.
+# Collision bits. Arm geoms (2) touch the world and objects (1) but not each other. Racked pipette tips
+# (contype 4, conaffinity 2) touch only the arm; the nozzle (contype 8) shares no bit with them, so it can
+# enter a tip and the task decides what happens.
 ARM_CLASS = 'contype="2" conaffinity="1"'
 # Pads grip with friction 1.5, condim 4, under the elliptic cone with impratio 10 (see the scene
 # options): the setting that held a 12 mm tube without slip.
@@ -57,14 +58,14 @@ def _pipette_xml(tool: str) -> str:
             rgba="0.2 0.45 0.85 1",
             mass="0.002",
         ),
-        # The nozzle collides with racks and walls (bit 2 vs 1) but never with tips (their conaffinity is 1).
+        # The nozzle collides with racks and walls but never with racked tips (see the collision bits).
         geom(
             "pipette_nozzle",
             "cylinder",
             (0.0032, 0.011),
             (0, 0, 0.101),
-            contype="2",
-            conaffinity="0",
+            contype="8",
+            conaffinity="1",
             rgba="0.75 0.75 0.8 1",
             mass="0.002",
         ),

@@ -8,7 +8,7 @@ from sim.experts.base import ScriptedExpert
 
 
 def make_expert(env: gym.Env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
-    """The scripted expert of `env`'s task. `noise` adds Gaussian noise (normalised units) to its actions."""
+    """The scripted expert of `env`'s task. `noise` is the relative std of Gaussian noise on its motions."""
     from sim.experts.centrifuge_tube_load import CentrifugeTubeLoadExpert
     from sim.experts.liquid_transfer import LiquidTransferExpert
     from sim.experts.petri_dish_delid import PetriDishDelidExpert

@@ -9,6 +9,7 @@ from sim.robot import DOWN_QUAT_WXYZ
 from sim.rotations import rotation_error
 
 OPEN, CLOSE = 1.0, -1.0
+NOISE_FLOOR = 0.05  # normalised action units of noise that remain when the expert holds still
 
 
 class ScriptedExpert:
@@ -17,13 +18,15 @@ class ScriptedExpert:
 
     def __init__(self, env: LabTask, noise: float = 0.0, seed: int | None = None) -> None:
         self.env = env
-        self.noise = noise  # std of Gaussian noise on the normalised translation/rotation actions
+        self.noise = noise  # relative std of the Gaussian noise on the translation/rotation actions
         self.rng = np.random.default_rng(seed)
 
     def act(self, obs: dict | None = None) -> np.ndarray:
         action = self.plan()
         if self.noise > 0:
-            action[:6] += self.rng.normal(0.0, self.noise, 6)
+            # Noise scales with the commanded motion: demos vary in their paths, yet the millimetre-level
+            # final approach (small actions) stays precise enough to succeed.
+            action[:6] += self.rng.normal(0.0, self.noise, 6) * (np.abs(action[:6]) + NOISE_FLOOR)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
     def plan(self) -> np.ndarray:

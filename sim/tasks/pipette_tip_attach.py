@@ -59,7 +59,8 @@ class PipetteTipAttach(LabTask):
                     "cylinder",
                     (COLLAR_RADIUS, COLLAR_HALF),
                     mass="0.0003",
-                    conaffinity="1",
+                    contype="4",
+                    conaffinity="2",
                     rgba="0.85 0.9 1.0 0.95",
                 )
             }
@@ -70,7 +71,8 @@ class PipetteTipAttach(LabTask):
                     (BODY_RADIUS, BODY_HALF),
                     (0, 0, -COLLAR_HALF - BODY_HALF),
                     mass="0.0002",
-                    conaffinity="1",
+                    contype="4",
+                    conaffinity="2",
                     rgba="0.85 0.9 1.0 0.95",
                 )
             }
@@ -80,6 +82,7 @@ class PipetteTipAttach(LabTask):
     def extra_xml(self) -> str:
         welds = "\n".join(
             f'<weld name="seat{index}" body1="pipette" body2="tip{index}" active="false"/>'
+            f'<weld name="rack_hold{index}" body1="tip_rack" body2="tip{index}"/>'
             for index in range(TIP_COUNT)
         )
         return f"<equality>{welds}</equality>"
@@ -87,6 +90,8 @@ class PipetteTipAttach(LabTask):
     def setup(self) -> None:
         self.tip_bodies = [self.model.body(f"tip{index}").id for index in range(TIP_COUNT)]
         self.seat_ids = [self.model.equality(f"seat{index}").id for index in range(TIP_COUNT)]
+        # Racked tips are held by welds rather than contacts: 48 resting contacts tripled the physics cost.
+        self.hold_ids = [self.model.equality(f"rack_hold{index}").id for index in range(TIP_COUNT)]
         self.pipette_body = self.model.body("pipette").id
         self.tcp_site = self.model.site("tcp").id
         self.nozzle_geom = self.geoms_named("pipette_nozzle")
@@ -98,7 +103,8 @@ class PipetteTipAttach(LabTask):
 
     def on_reset(self) -> None:
         self.seated: int | None = None
-        self.data.eq_active[:] = 0
+        self.data.eq_active[self.seat_ids] = 0
+        self.data.eq_active[self.hold_ids] = 1
 
     # ----- geometry ----------------------------------------------------------------------------------------
     def nozzle_end(self) -> np.ndarray:
@@ -155,6 +161,7 @@ class PipetteTipAttach(LabTask):
         self.model.eq_data[eq, 6:10] = rel_quat
         self.model.eq_data[eq, 10] = 1.0
         self.data.eq_active[eq] = 1
+        self.data.eq_active[self.hold_ids[index]] = 0
         self.seated = index
 
     def is_success(self) -> bool:

@@ -48,7 +48,7 @@ def test_expert_takes_over_mid_episode(name: str) -> None:
     successes = 0
     for seed in range(5):
         obs, _ = env.reset(seed=seed)
-        warmup = sim.make_expert(env, noise=0.6, seed=seed)
+        warmup = sim.make_expert(env, noise=1.0, seed=seed)
         for _ in range(int(rng.integers(5, 20))):  # a shaky policy runs for a while
             obs, _, terminated, truncated, _ = env.step(warmup.act(obs))
         expert = sim.make_expert(env)  # the simulated human takes over from wherever the arm is
