@@ -198,7 +198,7 @@ class PetriDishDelid(LabTask):
 
     def mask_parts(self) -> list[tuple[str, np.ndarray]]:
         return [
-            ("lid_rim", self.geoms_named("lid_rim")),
-            ("dish", np.concatenate([self.base_geoms, self.lid_top_geom])),
+            ("lid", self.lid_geoms),
+            ("dish", self.base_geoms),
             ("fingers", self.pad_geoms),
         ]

@@ -10,7 +10,7 @@ from sim.rendering import VIEWS, project_point
 
 # Which ground-truth position each mask part must cover.
 PART_ANCHORS = {
-    "petri_dish_delid": {"dish": "dish", "lid_rim": "lid"},
+    "petri_dish_delid": {"dish": "dish", "lid": "lid"},
     "centrifuge_tube_load": {"tube": "tube_top", "slot": "slot"},
     "liquid_transfer": {"liquid_surface": "liquid_surface", "target_well": "target_well", "tip": "tip_end"},
     "pipette_tip_attach": {"tips": "tip1", "nozzle": "nozzle", "rack": "tip_rack"},
