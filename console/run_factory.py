@@ -65,7 +65,7 @@ def run_config_for(spec: RunSpec) -> RunConfig:
     return cfg
 
 
-def demonstrations(spec: RunSpec, run_dir: Path, image_size: int) -> list:
+def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: int) -> list:
     """The run's demonstration EpisodeRecords, recording them with the scripted expert if needed."""
     demos_dir = Path(spec.demos_dir) if spec.demos_dir else run_dir / "demos"
     records, errors = load_episodes(demos_dir) if demos_dir.exists() else ([], [])
@@ -76,7 +76,9 @@ def demonstrations(spec: RunSpec, run_dir: Path, image_size: int) -> list:
             raise RuntimeError(f"{demos_dir} holds {len(records)} demonstrations, the run needs {spec.num_demos}")
         from console.demo_recorder import record_demos
 
-        record_demos(spec.task, spec.num_demos, demos_dir, seed=10_000 + spec.seed, image_size=image_size)
+        record_demos(
+            spec.task, spec.num_demos, demos_dir, seed=10_000 + spec.seed, image_size=image_size, patch_size=patch_size
+        )
         records, _ = load_episodes(demos_dir)
     return records[: spec.num_demos]
 
@@ -99,7 +101,7 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
     env = sim.make(spec.task, image_size=image_size, patch_size=policy.cfg.prefix.patch_size)
 
     buffers = ReplayBuffers.from_run_config(cfg)
-    for record in demonstrations(spec, run_dir, image_size):
+    for record in demonstrations(spec, run_dir, image_size, policy.cfg.prefix.patch_size):
         buffers.add_demonstration(record)
     episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
     if errors:
