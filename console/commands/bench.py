@@ -10,6 +10,7 @@ BENCHMARKS = (
     ("learner", "console.commands.bench_learner", "learner throughput: the paper's Table 2 on this machine"),
     ("actor", "console.commands.bench_actor", "chunk latency at batch 1: consistency vs flow head"),
     ("sim", "console.commands.bench_sim", "control steps/s with both camera views rendered, and mask cost"),
+    ("success", "console.commands.bench_success", "the paper's Table 1 in simulation: 4 methods x 4 tasks x seeds"),
 )
 
 

@@ -1,0 +1,54 @@
+"""`graft bench success`: the paper's Table 1 in simulation (4 methods x 4 tasks x seeds), resumable by cell."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("results/success"), help="results folder (resumable)")
+    parser.add_argument("--quick", action="store_true", help="a 15-minute smoke version (2 methods, 1 task, 1 seed)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--tasks", nargs="+", default=None, help="subset of tasks (default: all four)")
+    parser.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all four)")
+    parser.add_argument("--budget-steps", type=int, default=27_000, help="env steps per cell (27000 = 45 min at 10 Hz)")
+    parser.add_argument("--time-compression", type=float, default=10.0, help="sim speed over real time")
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the table and curves")
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.success_bench import SuccessBenchConfig, quick_config, run_all
+    from console.success_report import markdown_table, plot_curves
+
+    if args.quick:
+        cfg = quick_config(args.out)
+    else:
+        cfg = SuccessBenchConfig(
+            out_dir=args.out,
+            seeds=tuple(args.seeds),
+            budget_steps=args.budget_steps,
+            time_compression=args.time_compression,
+            eval_episodes=args.eval_episodes,
+        )
+        if args.tasks:
+            cfg = dataclasses.replace(cfg, tasks=tuple(args.tasks))
+        if args.methods:
+            cfg = dataclasses.replace(cfg, methods=tuple(args.methods))
+    if args.report_only:
+        cells = [json.loads(p.read_text()) for p in sorted((cfg.out_dir / "runs").glob("*/*/*/cell.json"))]
+    else:
+        cells = run_all(cfg)
+    table = markdown_table(cfg, cells)
+    (cfg.out_dir / "table.md").write_text(table + "\n")
+    (cfg.out_dir / "cells.json").write_text(json.dumps(cells, indent=2))
+    plot_curves(cfg, cfg.out_dir / "curves.png")
+    print(table)
+    print(
+        f"budget: {cfg.budget_steps} env steps = {cfg.robot_minutes:.1f} robot minutes at 10 Hz, "
+        f"sim at {cfg.time_compression:g}x real time; results in {cfg.out_dir}"
+    )
+    return 0

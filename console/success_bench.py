@@ -1,0 +1,142 @@
+"""`graft bench success`: the paper's Table 1 in simulation, cell by cell (method x task x seed), resumable.
+
+Every cell adapts the same prior with the same 10 demonstrations of its task under the same budget, with
+the simulated human stepping in when the task says recovery is unlikely, then evaluates the frozen
+policy. Budget: the paper gives each method 45 minutes of robot time at 10 Hz (27,000 env steps) with the
+learner running as fast as it can beside the robot. Here the sim steps `time_compression` times faster
+than real time (the control loop is held to 10 Hz x compression) while the learner runs free on its own
+thread, so a slower learner (RL-FM) gets fewer updates in the same robot time, as on the real robot; the
+learner's compute per robot-second is 1 / compression of the paper's. A finished cell writes `cell.json`
+and is never run again; an interrupted cell resumes from its run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from console.evaluation import evaluate
+from console.run_factory import RunSpec
+from console.training import LEARNER_CHECKPOINT, Budget, open_run, train
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
+from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
+
+METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
+TASKS = ("petri_dish_delid", "centrifuge_tube_load", "liquid_transfer", "pipette_tip_attach")
+PAPER_FINAL10 = {  # Table 1: successes in the final 10 episodes (PD, CT, PL, PT)
+    "rl-fm": {"petri_dish_delid": 2, "centrifuge_tube_load": 0, "liquid_transfer": 0, "pipette_tip_attach": 2},
+    "rl-cp": {"petri_dish_delid": 3, "centrifuge_tube_load": 3, "liquid_transfer": 9, "pipette_tip_attach": 5},
+    "graft-union": {"petri_dish_delid": 7, "centrifuge_tube_load": 2, "liquid_transfer": 8, "pipette_tip_attach": 6},
+    "graft": {"petri_dish_delid": 9, "centrifuge_tube_load": 9, "liquid_transfer": 8, "pipette_tip_attach": 7},
+}
+
+
+@dataclass(frozen=True)
+class SuccessBenchConfig:
+    out_dir: Path = Path("results/success")
+    methods: tuple[str, ...] = METHODS
+    tasks: tuple[str, ...] = TASKS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    budget_steps: int = 27_000  # the paper's 45 minutes at 10 Hz
+    time_compression: float = 10.0  # sim steps this many times faster than real time
+    eval_episodes: int = 50
+    prior_dir: Path = DEFAULT_PRIOR_DIR
+    learner_threads: int = 1
+
+    @property
+    def robot_minutes(self) -> float:
+        return self.budget_steps / 10.0 / 60.0
+
+
+def quick_config(out_dir: Path) -> SuccessBenchConfig:
+    """A 15-minute smoke version: two methods, one task, one seed, a short budget, few eval episodes."""
+    return SuccessBenchConfig(
+        out_dir=out_dir,
+        methods=("rl-cp", "graft"),
+        tasks=("centrifuge_tube_load",),
+        seeds=(0,),
+        budget_steps=1_500,
+        time_compression=10.0,
+        eval_episodes=5,
+    )
+
+
+def cell_dir(cfg: SuccessBenchConfig, task: str, method: str, seed: int) -> Path:
+    return cfg.out_dir / "runs" / task / method / f"s{seed}"
+
+
+def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progress: bool = True) -> dict:
+    """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
+    run_dir = cell_dir(cfg, task, method, seed)
+    done = run_dir / "cell.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    spec = RunSpec(
+        task=task,
+        method=method,
+        seed=seed,
+        prior_dir=str(cfg.prior_dir),
+        demos_dir=str(cfg.out_dir / "demos" / task),
+        simulated_human=True,
+        realtime_hz=10.0 * cfg.time_compression,
+        learner_threads=cfg.learner_threads,
+    )
+    _ensure_demos(cfg, task)
+    run, budget = open_run(run_dir, spec, Budget(env_steps=cfg.budget_steps))
+    train(run, budget, progress=progress)
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    final = rows[-ROLLING_EPISODES:]
+    policy = policy_from_prior(cfg.prior_dir, method)
+    state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False)
+    policy.load_trainable_state_dict(state["policy"])
+    result = evaluate(policy.eval(), task, cfg.eval_episodes)
+    cell = {
+        "task": task,
+        "method": method,
+        "seed": seed,
+        "episodes": len(rows),
+        "env_steps": rows[-1]["env_steps"] if rows else 0,
+        "learner_updates": int(state["iteration"]),
+        "final10_successes": sum(r["autonomous_success"] for r in final),
+        "final10_episodes": len(final),
+        "final10_interventions": sum(r["intervened"] for r in final),
+        "eval_success_rate": result.success_rate,
+        "eval_episodes": result.episodes,
+        "eval_failure_modes": result.failure_modes,
+        "grounding": result.grounding,
+        "grounding_chance": result.chance,
+        "budget": dataclasses.asdict(budget),
+        "time_compression": cfg.time_compression,
+    }
+    done.write_text(json.dumps(cell, indent=2))
+    return cell
+
+
+def _ensure_demos(cfg: SuccessBenchConfig, task: str) -> None:
+    """The task's 10 demonstrations, recorded once and shared by every method and seed."""
+    from console.demo_recorder import record_demos
+    from graft_core.checkpoint import read_config
+
+    prefix = read_config(cfg.prior_dir)["model"]["prefix"]
+    record_demos(
+        task,
+        10,
+        cfg.out_dir / "demos" / task,
+        seed=10_000,
+        image_size=int(prefix["image_size"]),
+        patch_size=int(prefix["patch_size"]),
+    )
+
+
+def run_all(cfg: SuccessBenchConfig, progress: bool = True) -> list[dict]:
+    """Every cell in a fixed order (seed-major, so partial results cover every method early)."""
+    cells = []
+    for seed in cfg.seeds:
+        for task in cfg.tasks:
+            for method in cfg.methods:
+                cells.append(run_cell(cfg, task, method, seed, progress))
+    return cells

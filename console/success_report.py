@@ -1,0 +1,102 @@
+"""Tables and curves for `graft bench success`: means with 95% intervals over seeds, beside the paper."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from pathlib import Path
+
+from console.success_bench import PAPER_FINAL10, SuccessBenchConfig, cell_dir
+from graft_core.runtime.metrics import read_metrics
+
+SHORT = {"petri_dish_delid": "PD", "centrifuge_tube_load": "CT", "liquid_transfer": "PL", "pipette_tip_attach": "PT"}
+# Two-sided 95% Student-t quantiles by degrees of freedom (n - 1).
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of its 95% interval over seeds (0 with one seed)."""
+    mean = statistics.fmean(values)
+    if len(values) < 2:
+        return mean, 0.0
+    return mean, T95.get(len(values) - 1, 1.96) * statistics.stdev(values) / math.sqrt(len(values))
+
+
+def _fmt(values: list[float]) -> str:
+    mean, half = mean_ci(values)
+    return f"{100 * mean:.0f} ± {100 * half:.0f}" if len(values) > 1 else f"{100 * mean:.0f}"
+
+
+def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
+    by = {(c["method"], c["task"], c["seed"]): c for c in cells}
+    tasks = list(cfg.tasks)
+    header = "| Method | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | Overall | Paper (final 10, overall) |"
+    lines = [
+        f"Success (%) over seeds {list(cfg.seeds)}: final 10 training episodes / frozen evaluation "
+        f"({cfg.eval_episodes} episodes); mean ± 95% interval over seeds.",
+        "",
+        header,
+        "|" + "---|" * (len(tasks) + 3),
+    ]
+    for method in cfg.methods:
+        row = [method]
+        overall_final, overall_eval = [], []
+        for task in tasks:
+            got = [by[(method, task, s)] for s in cfg.seeds if (method, task, s) in by]
+            final = [c["final10_successes"] / max(c["final10_episodes"], 1) for c in got]
+            evals = [c["eval_success_rate"] for c in got]
+            overall_final.append(final)
+            overall_eval.append(evals)
+            row.append(f"{_fmt(final)} / {_fmt(evals)}" if got else "n/a")
+        per_seed_final = [statistics.fmean(v) for v in zip(*overall_final, strict=False)] if all(overall_final) else []
+        per_seed_eval = [statistics.fmean(v) for v in zip(*overall_eval, strict=False)] if all(overall_eval) else []
+        row.append(f"{_fmt(per_seed_final)} / {_fmt(per_seed_eval)}" if per_seed_final else "n/a")
+        paper = PAPER_FINAL10[method]
+        row.append(
+            f"{sum(paper[t] for t in tasks)}/{10 * len(tasks)} ({10 * sum(paper[t] for t in tasks) / len(tasks):.1f}%)"
+        )
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(cfg: SuccessBenchConfig, out_path: Path) -> Path:
+    """Rolling success, intervention rate and episode length against robot time, one column per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(cfg.tasks)
+    fig, axes = plt.subplots(3, len(tasks), figsize=(4 * len(tasks), 8), squeeze=False, sharex="col")
+    keys = [
+        ("rolling_success", "rolling success"),
+        ("intervention_rate", "intervention rate"),
+        ("episode_length", "episode length"),
+    ]
+    for col, task in enumerate(tasks):
+        for method in cfg.methods:
+            for seed in cfg.seeds:
+                path = cell_dir(cfg, task, method, seed) / "metrics.jsonl"
+                if not path.exists():
+                    continue
+                rows = read_metrics(path)
+                minutes = [r["env_steps"] / 600.0 for r in rows]  # robot minutes at 10 Hz
+                for row_i, (key, _) in enumerate(keys):
+                    axes[row_i][col].plot(
+                        minutes,
+                        [r[key] for r in rows],
+                        label=method if seed == cfg.seeds[0] else None,
+                        color=f"C{cfg.methods.index(method)}",
+                        alpha=0.8,
+                        lw=1.2,
+                    )
+        axes[0][col].set_title(SHORT.get(task, task))
+        axes[-1][col].set_xlabel("robot time (min at 10 Hz)")
+    for row_i, (_, label) in enumerate(keys):
+        axes[row_i][0].set_ylabel(label)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path
