@@ -12,6 +12,8 @@ COMMAND_MODULES = (
     "console.commands.sim_commands",
     "console.commands.train",
     "console.commands.export_eval",
+    "console.commands.demos",
+    "console.commands.pretrain",
 )
 
 

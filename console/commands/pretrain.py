@@ -1,0 +1,165 @@
+"""`graft pretrain`: record demonstrations of every task, behaviour-clone the prior on them, export it.
+
+Demonstrations go to `<demos>/<task>/` (recorded only where missing, so a re-run reuses them), the
+resumable training checkpoints to `<out>/checkpoints/`, and the final prior to `<out>/prior/`
+(and, with --export, to a second folder such as graft_core/assets/prior). Re-running the same
+command after an interruption continues from the latest checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import time
+from pathlib import Path
+
+from graft_core.pretrain import PretrainConfig
+
+# Pretraining demonstrations randomise objects within +-10 mm; adaptation and evaluation use the
+# paper's +-30 mm, so the prior has room to improve (graft_core.pretrain explains the choice).
+PRETRAIN_RANDOMIZE_RANGE = 0.01
+DEFAULT_DEMOS_PER_TASK = 40
+# Pretraining layouts start at seed 100_000 + 1000 * --seed, clear of the adaptation and evaluation seeds.
+DEMO_SEED_OFFSET = 100_000
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    text = "pretrain the prior (prefix, anchors, flow and consistency heads) by behaviour cloning on demonstrations"
+    parser = subparsers.add_parser("pretrain", help=text, description=text + ".")
+    defaults = PretrainConfig()
+    parser.add_argument("--out", required=True, type=Path, help="output folder: checkpoints/ and prior/")
+    parser.add_argument("--demos", type=Path, default=None, help="demonstration folder (default: OUT/demos)")
+    parser.add_argument("--tasks", nargs="+", default=None, help="sim tasks to learn (default: every task)")
+    parser.add_argument("--demos-per-task", type=int, default=DEFAULT_DEMOS_PER_TASK, help="successful demos per task")
+    parser.add_argument(
+        "--randomize-range",
+        type=float,
+        default=PRETRAIN_RANDOMIZE_RANGE,
+        help="object perturbation half-width of the pretraining demos, m (adaptation uses 0.03)",
+    )
+    parser.add_argument("--noise", type=float, default=0.1, help="expert action noise of the pretraining demos")
+    parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps")
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--lr", type=float, default=defaults.lr, help="peak learning rate")
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps between checkpoints"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
+    parser.add_argument(
+        "--export", type=Path, default=None, help="also write the prior here (e.g. graft_core/assets/prior)"
+    )
+    parser.add_argument(
+        "--export-dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="weights dtype of the exported prior (bfloat16 halves the file)",
+    )
+    parser.set_defaults(handler=run)
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The command as it would be typed, with every option spelled out (stored in the prior's meta)."""
+    parts = ["graft", "pretrain"]
+    for name, value in sorted(vars(args).items()):
+        if name in ("handler", "command") or value is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        parts += [flag, *map(str, value)] if isinstance(value, list) else [flag, str(value)]
+    return shlex.join(parts)
+
+
+def record_pretraining_demos(
+    args: argparse.Namespace, tasks: list[str], demos_dir: Path, image_size: int, patch_size: int
+) -> list:
+    from tqdm import tqdm
+
+    from console.demo_recorder import existing_demos, record_demos
+    from graft_core.episode_log import load_episodes
+
+    records = []
+    for task in tasks:
+        task_dir = demos_dir / task
+        already = min(len(existing_demos(task_dir, task)), args.demos_per_task)
+        with tqdm(total=args.demos_per_task, initial=already, desc=f"demos {task}", unit="demo") as bar:
+
+            def progress(recorded: int, discarded: int, bar=bar, already=already) -> None:
+                bar.update(already + recorded - bar.n)
+                bar.set_postfix(discarded=discarded)
+
+            recording = record_demos(
+                task,
+                args.demos_per_task,
+                task_dir,
+                seed=DEMO_SEED_OFFSET + 1000 * args.seed,
+                noise=args.noise,
+                proposals="none",  # pretraining does not ground the anchors; masks would only cost time
+                progress=progress,
+                image_size=image_size,
+                patch_size=patch_size,
+                randomize_range=args.randomize_range,
+            )
+        loaded, errors = load_episodes(task_dir)
+        if errors:
+            raise RuntimeError("unreadable demonstrations: " + "; ".join(str(e) for e in errors))
+        records += [r for r in loaded if r.is_demonstration][: args.demos_per_task]
+        if recording.discarded:
+            print(f"{task}: {recording.discarded} failed expert attempts discarded")
+    return records
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    import sim
+    from graft_core.checkpoint import read_config, save_prior
+    from graft_core.config import ModelConfig
+    from graft_core.pretrain import pretrain
+
+    tasks = args.tasks or sorted(sim.TASKS)
+    unknown = sorted(set(tasks) - set(sim.TASKS))
+    if unknown:
+        raise SystemExit(f"unknown tasks {unknown}; expected some of {sorted(sim.TASKS)}")
+    model_cfg = ModelConfig()
+    demos_dir = args.demos or args.out / "demos"
+    records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)
+
+    cfg = dataclasses.replace(
+        PretrainConfig(),
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        checkpoint_every=args.checkpoint_every,
+        seed=args.seed,
+    )
+    meta = {
+        "command": command_line(args),
+        "tasks": tasks,
+        "demos": {
+            "per_task": args.demos_per_task,
+            "randomize_range": args.randomize_range,
+            "noise": args.noise,
+            "expert": "scripted",
+        },
+    }
+    bar = tqdm(total=cfg.steps, desc="pretrain", unit="step")
+    started = time.perf_counter()
+
+    def progress(step: int, info: dict[str, float]) -> None:
+        bar.update(step - bar.n)  # the first call after a resume jumps to the resumed step
+        bar.set_postfix(loss=f"{info['loss']:.3f}", fm=f"{info['fm/loss']:.3f}", bc=f"{info['bc']:.4f}")
+
+    result = pretrain(records, model_cfg, cfg, args.out, meta=meta, progress=progress)
+    bar.close()
+    ran = result.steps - result.resumed_from
+    seconds = time.perf_counter() - started
+    if ran:
+        print(f"{ran} steps in {seconds:.0f} s: {ran / seconds:.3f} steps/s, {seconds / ran:.2f} s/step")
+    print(f"prior: {result.prior_dir}")
+    if args.export is not None:
+        dtype = torch.bfloat16 if args.export_dtype == "bfloat16" else None
+        exported = save_prior(args.export, result.prior, read_config(result.prior_dir)["meta"], dtype=dtype)
+        size_mb = (exported / "model.safetensors").stat().st_size / 1e6
+        print(f"exported: {exported} ({size_mb:.1f} MB)")
+    return 0

@@ -1,0 +1,246 @@
+"""Checkpoints: weights as safetensors beside a JSON config, the pretrained prior, and policies built from it.
+
+A checkpoint is a folder holding `model.safetensors` (the state dict) and `config.json`
+({"format", "version", "kind", "model": asdict(ModelConfig), "weights_dtype", "meta": {...}}), where
+meta says how it was made (command, seed, steps, data). The pretrained PRIOR is one such checkpoint
+of a `PriorModel`: the prefix, the anchors, a flow-matching head and a consistency head, each head
+with its own action expert. `policy_from_prior` turns it into any method's GraftPolicy; every method
+starts from the same prefix weights:
+
+- rl-fm: prefix + flow head;
+- rl-cp: prefix + consistency head (trained with and without anchor tokens, so it works without);
+- graft-union, graft: prefix + consistency head + anchors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from graft_core.config import ModelConfig, method_config
+from graft_core.model.action_expert import ActionExpert
+from graft_core.model.anchors import ViewAnchors
+from graft_core.model.heads import ConsistencyHead, FlowMatchingHead
+from graft_core.model.policy import GraftPolicy
+from graft_core.model.prefix import TinyVLMPrefix
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+FORMAT_NAME = "graft.checkpoint"
+FORMAT_VERSION = 1
+PRIOR_KIND = "prior"
+DEFAULT_PRIOR_DIR = Path(__file__).resolve().parent / "assets" / "prior"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, unreadable or does not fit the model; the message names the file."""
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path = Path(path)
+
+
+# ----- configs ---------------------------------------------------------------------------------------------
+def model_config_to_dict(cfg: ModelConfig) -> dict:
+    """JSON-able dict of a ModelConfig (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _from_dict(cls: type, data: dict, where: str) -> object:
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown fields {unknown} for {cls.__name__}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _from_dict(hint, value, f"{where}.{name}")
+        elif typing.get_origin(hint) is tuple:
+            kwargs[name] = tuple(value)  # JSON has no tuples; the frozen configs hash them
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)  # fields absent from an older file keep their defaults
+
+
+def model_config_from_dict(data: dict) -> ModelConfig:
+    """Rebuild the nested frozen ModelConfig written by `model_config_to_dict`."""
+    return typing.cast(ModelConfig, _from_dict(ModelConfig, data, "model"))
+
+
+# ----- generic save / load ---------------------------------------------------------------------------------
+def save_checkpoint(
+    directory: str | Path,
+    state: dict[str, Tensor],
+    model_cfg: ModelConfig,
+    kind: str,
+    meta: dict | None = None,
+    dtype: torch.dtype | None = None,
+) -> Path:
+    """Write `state` (cast to `dtype` when given) and the config; returns the folder.
+
+    Both files are written under temporary names and renamed, so a crash never leaves a
+    half-written checkpoint under the final names.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tensors = {k: (v.detach().to(dtype) if dtype is not None else v.detach()).contiguous() for k, v in state.items()}
+    dtype_name = str(next(iter(tensors.values())).dtype).removeprefix("torch.") if tensors else "float32"
+    config = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "kind": kind,
+        "weights_dtype": dtype_name,
+        "model": model_config_to_dict(model_cfg),
+        "meta": meta or {},
+    }
+    weights_tmp = directory / (WEIGHTS_FILE + ".tmp")
+    config_tmp = directory / (CONFIG_FILE + ".tmp")
+    save_file(tensors, str(weights_tmp), metadata={"format": FORMAT_NAME, "kind": kind})
+    config_tmp.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    weights_tmp.replace(directory / WEIGHTS_FILE)
+    config_tmp.replace(directory / CONFIG_FILE)
+    return directory
+
+
+def read_config(directory: str | Path) -> dict:
+    """The parsed config.json of a checkpoint folder, checked for format."""
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(path, "checkpoint config not found")
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CheckpointError(path, f"unreadable checkpoint config ({err})") from err
+    if not isinstance(config, dict) or config.get("format") != FORMAT_NAME:
+        raise CheckpointError(path, f"not a {FORMAT_NAME} config")
+    if config.get("version") != FORMAT_VERSION:
+        raise CheckpointError(path, f"unsupported checkpoint version {config.get('version')!r}")
+    return config
+
+
+def read_checkpoint(directory: str | Path) -> tuple[dict[str, Tensor], ModelConfig, dict]:
+    """(state dict as stored, ModelConfig, full config dict) of a checkpoint folder."""
+    config = read_config(directory)
+    config_path = Path(directory) / CONFIG_FILE
+    try:
+        model_cfg = model_config_from_dict(config["model"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(config_path, f"bad model config ({err})") from err
+    weights_path = Path(directory) / WEIGHTS_FILE
+    if not weights_path.is_file():
+        raise CheckpointError(weights_path, "checkpoint weights not found")
+    try:
+        state = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(weights_path, f"corrupt or unreadable weights ({err})") from err
+    return state, model_cfg, config
+
+
+def load_state_checked(module: nn.Module, state: dict[str, Tensor], path: str | Path) -> None:
+    """Load `state` into `module` (cast to its dtype), listing missing, unexpected and mis-shaped tensors."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    mismatched = [
+        f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}"
+        for k, v in own.items()
+        if k in state and state[k].shape != v.shape
+    ]
+    if missing or unexpected or mismatched:
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)} tensors (e.g. {missing[:3]})")
+        if unexpected:
+            parts.append(f"unexpected {len(unexpected)} tensors (e.g. {unexpected[:3]})")
+        if mismatched:
+            parts.append(f"shape mismatch (checkpoint vs model) {mismatched[:3]}")
+        raise CheckpointError(path, "weights do not fit the model: " + "; ".join(parts))
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+
+
+# ----- the prior -------------------------------------------------------------------------------------------
+class PriorModel(nn.Module):
+    """Everything pretraining produces: prefix, anchors, and both heads, each with its own expert."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.prefix = TinyVLMPrefix(cfg.prefix)
+        self.anchors = ViewAnchors(cfg.anchors, self.prefix.views, self.prefix.width, cfg.expert.width)
+        flow_cfg = dataclasses.replace(cfg.expert, head="flow")
+        cm_cfg = dataclasses.replace(cfg.expert, head="consistency")
+        self.flow_head = FlowMatchingHead(flow_cfg, ActionExpert(flow_cfg, self.prefix))
+        self.consistency_head = ConsistencyHead(cm_cfg, ActionExpert(cm_cfg, self.prefix))
+
+
+def prior_config(model_cfg: ModelConfig) -> ModelConfig:
+    """The config a prior is stored with: anchors on (the prior always holds them)."""
+    return dataclasses.replace(model_cfg, anchors=dataclasses.replace(model_cfg.anchors, enabled=True))
+
+
+def save_prior(
+    directory: str | Path, prior: PriorModel, meta: dict | None = None, dtype: torch.dtype | None = None
+) -> Path:
+    """Write a prior checkpoint; `dtype=torch.bfloat16` halves the shipped file."""
+    return save_checkpoint(directory, prior.state_dict(), prior_config(prior.cfg), PRIOR_KIND, meta, dtype)
+
+
+def load_prior(directory: str | Path = DEFAULT_PRIOR_DIR) -> PriorModel:
+    """The PriorModel of a prior checkpoint, weights in float32."""
+    state, model_cfg, config = read_checkpoint(directory)
+    if config.get("kind") != PRIOR_KIND:
+        raise CheckpointError(
+            Path(directory) / CONFIG_FILE, f"expected a {PRIOR_KIND!r} checkpoint, got {config.get('kind')!r}"
+        )
+    prior = PriorModel(model_cfg)
+    load_state_checked(prior, state, Path(directory) / WEIGHTS_FILE)
+    return prior
+
+
+def method_model_config(prior_cfg: ModelConfig, method: str) -> ModelConfig:
+    """The method's model config with the prior's prefix, expert and anchor widths."""
+    preset = method_config(method).model
+    return dataclasses.replace(
+        preset,
+        prefix=prior_cfg.prefix,
+        expert=dataclasses.replace(prior_cfg.expert, head=preset.expert.head),
+        anchors=dataclasses.replace(prior_cfg.anchors, enabled=preset.anchors.enabled),
+    )
+
+
+def policy_state_from_prior(prior_state: dict[str, Tensor], cfg: ModelConfig) -> dict[str, Tensor]:
+    """Rename a prior's tensors to a GraftPolicy's: the method's head becomes `head.*`."""
+    head_prefix = "flow_head." if cfg.expert.head == "flow" else "consistency_head."
+    state = {}
+    for name, tensor in prior_state.items():
+        if name.startswith("prefix."):
+            state[name] = tensor
+        elif name.startswith("anchors.") and cfg.anchors.enabled:
+            state[name] = tensor
+        elif name.startswith(head_prefix):
+            state["head." + name.removeprefix(head_prefix)] = tensor
+    return state
+
+
+def policy_from_prior(prior_dir: str | Path = DEFAULT_PRIOR_DIR, method: str = "graft") -> GraftPolicy:
+    """The method's GraftPolicy initialised from the prior (prefix frozen, as adaptation needs)."""
+    state, prior_cfg, config = read_checkpoint(prior_dir)
+    if config.get("kind") != PRIOR_KIND:
+        raise CheckpointError(
+            Path(prior_dir) / CONFIG_FILE, f"expected a {PRIOR_KIND!r} checkpoint, got {config.get('kind')!r}"
+        )
+    cfg = method_model_config(prior_cfg, method)
+    policy = GraftPolicy(cfg)
+    load_state_checked(policy, policy_state_from_prior(state, cfg), Path(prior_dir) / WEIGHTS_FILE)
+    return policy

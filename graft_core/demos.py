@@ -1,0 +1,83 @@
+"""Demonstration episodes as a behaviour-cloning dataset: every (s_j, a_{j:j+H-1}) window as tensors.
+
+Each window's start frame is stacked once into uint8 tensors (row w of every tensor is window w), so a
+batch is an index lookup, not a walk over dicts.
+Windows follow the replay rules (`episode_windows`): a terminated demonstration contributes a window
+at every step, the tail padded with its last action, so the policy also learns to hold still at
+the goal.
+Dimension legend: W windows, B batch, H horizon, A action dim, T_text text tokens.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from graft_core.config import PrefixConfig
+from graft_core.model.tokenizer import tokenize
+from graft_core.replay.windows import episode_windows
+from graft_core.types import EpisodeRecord, ObsBatch
+
+
+@dataclass
+class DemoDataset:
+    images: dict[str, Tensor]  # view -> (W, H_img, W_img, 3) uint8
+    states: Tensor  # (W, 8) float32
+    text_tokens: Tensor  # (W, T_text) int64
+    text_mask: Tensor  # (W, T_text) bool
+    chunks: Tensor  # (W, H, A) float32 executed actions a_{j:j+H-1}
+    num_episodes: int
+
+    @property
+    def num_windows(self) -> int:
+        return int(self.chunks.shape[0])
+
+    def batch(self, windows: Tensor) -> tuple[ObsBatch, Tensor]:
+        """Observations (B rows) and action chunks (B, H, A) of window indices (B,)."""
+        obs = ObsBatch(
+            images={v: x[windows] for v, x in self.images.items()},
+            state=self.states[windows],
+            text_tokens=self.text_tokens[windows],
+            text_mask=self.text_mask[windows],
+        )
+        return obs, self.chunks[windows]
+
+
+def demo_dataset(records: Sequence[EpisodeRecord], cfg: PrefixConfig, horizon: int) -> DemoDataset:
+    """Stack the start frame and chunk of every window of `records` (images must match cfg.image_size)."""
+    if not records:
+        raise ValueError("pretraining needs at least one demonstration episode")
+    size = cfg.image_size
+    images: dict[str, list[np.ndarray]] = {v: [] for v in cfg.views}
+    states, instructions, chunks = [], [], []
+    for record in records:
+        windows = episode_windows(record, horizon)
+        for window in windows:
+            _, step = window.obs_key
+            obs = record.observations[step]
+            for view in cfg.views:
+                image = np.asarray(obs["images"][view])
+                if image.shape != (size, size, 3):
+                    raise ValueError(
+                        f"episode {record.episode_id!r}: {view} images are {image.shape}, the model expects "
+                        f"({size}, {size}, 3)"
+                    )
+                images[view].append(image)
+            states.append(np.asarray(obs["state"], dtype=np.float32))
+            instructions.append(str(obs["instruction"]))
+            chunks.append(window.actions)
+    if not chunks:
+        raise ValueError(f"no {horizon}-step windows in {len(records)} episodes (all shorter than the horizon?)")
+    tokens, mask = tokenize(instructions, cfg.vocab_size, cfg.max_text_tokens)
+    return DemoDataset(
+        images={v: torch.from_numpy(np.stack(x)) for v, x in images.items()},
+        states=torch.from_numpy(np.stack(states)),
+        text_tokens=tokens,
+        text_mask=mask,
+        chunks=torch.from_numpy(np.stack(chunks).astype(np.float32)),
+        num_episodes=len(records),
+    )

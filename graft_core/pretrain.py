@@ -1,0 +1,282 @@
+"""Pretraining the prior: behaviour cloning of both heads, the anchors and the prefix on demonstrations.
+
+Objective per batch (all terms backpropagate into the prefix, which is trained here and frozen only
+during adaptation):
+
+    L = lambda_flow * L_FM(flow head) + lambda_consistency * L_CT(consistency head)
+        + lambda_bc * || f(sigma_max w, sigma_max) - a ||^2   (one-step consistency sample)
+
+How each head is initialised for the four methods:
+- the flow head (rl-fm) learns flow matching without anchor tokens, as rl-fm runs without anchors;
+- the consistency head (rl-cp, graft-union, graft) sees the anchor tokens on a random half of the
+  batches (anchor-token dropout, `anchor_prob`), so the same weights act with anchors (graft,
+  graft-union) and without them (rl-cp). The anchors module learns only through that head: it is
+  not grounded here; proposal supervision is the adaptation phase's job.
+
+Data: scripted demonstrations of every task, recorded by the CLI (graft_core never imports sim)
+with objects randomised only within +-10 mm, while adaptation and evaluation randomise within
++-30 mm (the paper's protocol). The prior thus learns the task structure, the instructions and the
+approach motions, but not the precise, position-dependent corrections the outer two thirds of the
+range need: its success there lands well below the expert's, which leaves online adaptation room to
+show. docs/pretraining.md gives the command and seed of the shipped prior.
+
+Augmentation: a random shift of up to `shift_pixels` per view (DrQ-style pad-and-crop), cheap and
+known to help behaviour cloning from pixels generalise over small object displacements.
+
+Resume: every `checkpoint_every` steps the model (float32), optimizer, step count and the random
+generator go to `<out>/checkpoints/step_NNNNNNN/`; `pretrain` continues from the latest one found
+there, so an interrupted run ends with the same weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from graft_core.checkpoint import (
+    CheckpointError,
+    PriorModel,
+    load_state_checked,
+    prior_config,
+    read_checkpoint,
+    save_prior,
+)
+from graft_core.config import ModelConfig
+from graft_core.demos import DemoDataset, demo_dataset
+from graft_core.types import EpisodeRecord, ObsBatch
+
+CHECKPOINTS_DIR = "checkpoints"
+PRIOR_DIR = "prior"
+TRAIN_STATE_FILE = "train_state.pt"
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Behaviour-cloning pretraining of the prior."""
+
+    steps: int = 6000  # optimizer steps; see docs/pretraining.md for the time this takes
+    batch_size: int = 32
+    lr: float = 3e-4  # peak AdamW learning rate
+    warmup_steps: int = 200  # linear warm-up, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float = 0.1
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    lambda_flow: float = 1.0  # flow-matching loss of the flow head
+    lambda_consistency: float = 1.0  # consistency-training loss of the consistency head
+    lambda_bc: float = 1.0  # MSE of the one-step consistency sample to the demonstrated chunk
+    anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
+    shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
+    checkpoint_every: int = 500  # steps between resumable checkpoints
+    keep_checkpoints: int = 2  # older checkpoints are deleted
+    # bf16 autocast for the prefix, most of the compute (about 2x faster on CPUs with bf16 matrix units);
+    # anchors and heads run in float32: consistency training compares nearby outputs bf16 would blur.
+    bf16_prefix: bool = True
+    seed: int = 0
+    num_threads: int = 2  # torch threads (the machine has two cores)
+
+
+@dataclass
+class PretrainResult:
+    prior: PriorModel
+    prior_dir: Path
+    steps: int
+    resumed_from: int  # step the run continued from (0: fresh)
+    losses: list[float]  # total loss of each step run in this call
+    seconds: float
+
+
+ProgressFn = Callable[[int, dict[str, float]], None]
+
+
+def random_shift(images: Tensor, pad: int, generator: torch.Generator) -> Tensor:
+    """(B, H, W, 3) uint8 -> the same shape, each image shifted by up to `pad` pixels (edges replicated).
+
+    A gather with clamped indices is the pad-and-crop of DrQ without leaving uint8.
+    """
+    if pad <= 0:
+        return images
+    b, h, w, _ = images.shape
+    shifts = torch.randint(-pad, pad + 1, (b, 2), generator=generator)  # (B, 2) rows, columns
+    rows = (torch.arange(h)[None] + shifts[:, :1]).clamp(0, h - 1)  # (B, H)
+    cols = (torch.arange(w)[None] + shifts[:, 1:]).clamp(0, w - 1)  # (B, W)
+    batch = torch.arange(b)[:, None, None]  # (B, 1, 1)
+    return images[batch, rows[:, :, None], cols[:, None, :]]  # (B, H, W, 3)
+
+
+def augment(obs: ObsBatch, pad: int, generator: torch.Generator) -> ObsBatch:
+    """Shift every view independently: the wrist and side cameras move independently on a real rig."""
+    images = {v: random_shift(x, pad, generator) for v, x in obs.images.items()}
+    return dataclasses.replace(obs, images=images)
+
+
+def bc_losses(
+    prior: PriorModel,
+    obs: ObsBatch,
+    chunks: Tensor,
+    use_anchors: bool,
+    cfg: PretrainConfig,
+    generator: torch.Generator,
+) -> tuple[Tensor, dict[str, float]]:
+    """The pretraining objective of one batch; chunks (B, H, A). The prefix runs with gradients."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_prefix):
+        prefix = prior.prefix(obs)
+    prefix = prefix.to(torch.float32)
+    anchor_tokens = prior.anchors(prefix.view_tokens, prefix.context).tokens if use_anchors else None
+    flow, flow_info = prior.flow_head.generative_loss(prefix, obs.state, None, chunks, generator)
+    consistency, cm_info = prior.consistency_head.generative_loss(prefix, obs.state, anchor_tokens, chunks, generator)
+    sample = prior.consistency_head.sample(prefix, obs.state, anchor_tokens, generator)
+    bc = (sample.raw - chunks).pow(2).mean()  # raw, not clamped: no gradient lost at the bounds
+    loss = cfg.lambda_flow * flow + cfg.lambda_consistency * consistency + cfg.lambda_bc * bc
+    info = {"loss": float(loss.detach()), "bc": float(bc.detach()), **flow_info, **cm_info}
+    return loss, info
+
+
+def learning_rate(step: int, cfg: PretrainConfig) -> float:
+    """Linear warm-up over warmup_steps, then cosine decay to min_lr_ratio * lr at cfg.steps."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def checkpoint_dirs(out_dir: str | Path) -> list[Path]:
+    """Finished resumable checkpoints under out_dir, oldest first."""
+    root = Path(out_dir) / CHECKPOINTS_DIR
+    if not root.is_dir():
+        return []
+    dirs = [p for p in root.iterdir() if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit()]
+    return sorted(dirs, key=lambda p: int(p.name[5:]))
+
+
+def _save_resumable(
+    out_dir: Path,
+    prior: PriorModel,
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+    step: int,
+    run_meta: dict,
+    keep: int,
+) -> Path:
+    root = out_dir / CHECKPOINTS_DIR
+    final = root / f"step_{step:07d}"
+    staging = root / f"step_{step:07d}.tmp"
+    shutil.rmtree(staging, ignore_errors=True)
+    save_prior(staging, prior, {**run_meta, "step": step})
+    train_state = {"step": step, "optimizer": optimizer.state_dict(), "generator": generator.get_state()}
+    torch.save(train_state, staging / TRAIN_STATE_FILE)
+    shutil.rmtree(final, ignore_errors=True)
+    staging.rename(final)  # a killed run leaves only *.tmp, which checkpoint_dirs ignores
+    for old in checkpoint_dirs(out_dir)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _resume(
+    directory: Path,
+    prior: PriorModel,
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+    run_meta: dict,
+) -> int:
+    state, _, config = read_checkpoint(directory)
+    saved = config.get("meta", {})
+    for key in ("pretrain", "model", "data"):
+        if saved.get(key) != run_meta[key]:
+            raise CheckpointError(
+                directory,
+                f"cannot resume: its {key} settings differ from this run's "
+                f"({saved.get(key)} vs {run_meta[key]}); use a new output folder",
+            )
+    load_state_checked(prior, state, directory)
+    path = directory / TRAIN_STATE_FILE
+    try:
+        train_state = torch.load(path, weights_only=True)
+        optimizer.load_state_dict(train_state["optimizer"])
+        generator.set_state(train_state["generator"])
+    except (OSError, RuntimeError, KeyError, ValueError) as err:
+        raise CheckpointError(path, f"unreadable training state ({err})") from err
+    return int(train_state["step"])
+
+
+def data_summary(records: Sequence[EpisodeRecord], dataset: DemoDataset) -> dict:
+    """What the prior was trained on, stored in its meta (and compared on resume)."""
+    tasks: dict[str, int] = {}
+    for record in records:
+        task = str(record.info.get("task", "unknown"))
+        tasks[task] = tasks.get(task, 0) + 1
+    return {"episodes": len(records), "windows": dataset.num_windows, "episodes_per_task": tasks}
+
+
+def pretrain(
+    records: Sequence[EpisodeRecord],
+    model_cfg: ModelConfig,
+    cfg: PretrainConfig,
+    out_dir: str | Path,
+    meta: dict | None = None,
+    progress: ProgressFn | None = None,
+) -> PretrainResult:
+    """Train a prior on demonstration `records` (resuming from out_dir's latest checkpoint) and write it
+    to `<out_dir>/prior/` in float32. `meta` (command, data description) is stored with it; `progress`
+    is called after every step with the step count and that step's losses."""
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    torch.set_num_threads(cfg.num_threads)
+    model_cfg = prior_config(model_cfg)
+    dataset = demo_dataset(records, model_cfg.prefix, model_cfg.expert.horizon)
+    run_meta = {
+        **(meta or {}),
+        "pretrain": dataclasses.asdict(cfg),
+        "model": dataclasses.asdict(model_cfg),
+        "data": data_summary(records, dataset),
+    }
+    run_meta = json.loads(json.dumps(run_meta))  # as it reads back from the JSON on resume
+
+    torch.manual_seed(cfg.seed)  # the initial weights
+    prior = PriorModel(model_cfg)
+    prior.train()
+    optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    generator = torch.Generator().manual_seed(cfg.seed)  # batches, augmentation, noise, anchor dropout
+
+    step = 0
+    existing = checkpoint_dirs(out_dir)
+    if existing:
+        step = _resume(existing[-1], prior, optimizer, generator, run_meta)
+    resumed_from = step
+
+    losses: list[float] = []
+    while step < cfg.steps:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, cfg)
+        windows = torch.randint(0, dataset.num_windows, (cfg.batch_size,), generator=generator)  # (B,)
+        obs, chunks = dataset.batch(windows)
+        obs = augment(obs, cfg.shift_pixels, generator)
+        use_anchors = bool(torch.rand((), generator=generator) < cfg.anchor_prob)
+        loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}: {info}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(prior.parameters(), cfg.grad_clip))
+        info["lr"] = optimizer.param_groups[0]["lr"]
+        optimizer.step()
+        step += 1
+        losses.append(info["loss"])
+        if progress is not None:
+            progress(step, info)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            _save_resumable(out_dir, prior, optimizer, generator, step, run_meta, cfg.keep_checkpoints)
+
+    prior.eval()
+    seconds = time.perf_counter() - started
+    final_meta = {**run_meta, "steps": step, "final_loss": losses[-1] if losses else None}
+    prior_dir = save_prior(out_dir / PRIOR_DIR, prior, final_meta)
+    return PretrainResult(prior, prior_dir, step, resumed_from, losses, seconds)
