@@ -1,0 +1,132 @@
+"""Pretraining on a tiny model: the loss falls, an interrupted run resumes to the same weights, bad resumes fail."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from graft_core.checkpoint import CheckpointError, load_prior, policy_from_prior
+from graft_core.demos import demo_dataset
+from graft_core.pretrain import PretrainConfig, checkpoint_dirs, learning_rate, pretrain, random_shift
+from graft_core.synthetic import synthetic_episode
+from tests.tiny_config import tiny_run_config
+
+
+@pytest.fixture(scope="module")
+def model_cfg():
+    return tiny_run_config("graft").model
+
+
+def _records(model_cfg, episodes=2, length=12):
+    rng = np.random.default_rng(0)
+    records = []
+    for i in range(episodes):
+        record = synthetic_episode(f"d{i}", length, model_cfg.prefix, rng, demonstration=True)
+        # Smooth, state-dependent chunks are learnable; the synthetic uniform actions are pure noise.
+        record.actions = np.tile(np.linspace(-0.5, 0.5, 7, dtype=np.float32) * (1 - 2 * (i % 2)), (length, 1))
+        records.append(record)
+    return records
+
+
+def _cfg(**overrides):
+    base = PretrainConfig(
+        steps=20, batch_size=8, lr=1e-3, warmup_steps=2, checkpoint_every=5, bf16_prefix=False, num_threads=1
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+def test_loss_is_finite_and_falls_on_a_fixed_dataset(model_cfg, tmp_path):
+    terms = []
+    result = pretrain(
+        _records(model_cfg),
+        model_cfg,
+        _cfg(steps=30, checkpoint_every=100),
+        tmp_path,
+        progress=lambda step, info: terms.append([info["fm/loss"], info["bc"]]),
+    )
+    losses, terms = np.array(result.losses), np.array(terms)  # (30,), (30, 2)
+    assert len(losses) == 30 and np.isfinite(losses).all()
+    assert losses[-10:].mean() < 0.8 * losses[:10].mean()
+    # The consistency-training term is noisy step to step (a random noise-level pair per batch); the
+    # flow-matching and one-step BC terms fall steadily.
+    assert (terms[-5:].mean(0) < 0.8 * terms[:5].mean(0)).all()
+
+
+def test_every_term_reaches_the_prefix(model_cfg, tmp_path):
+    """The prefix is trained during pretraining (it is frozen only during adaptation)."""
+    torch.manual_seed(0)
+    result = pretrain(_records(model_cfg), model_cfg, _cfg(steps=3, checkpoint_every=100), tmp_path / "a")
+    fresh = pretrain(_records(model_cfg), model_cfg, _cfg(steps=1, checkpoint_every=100, lr=0.0), tmp_path / "b")
+    trained, initial = result.prior.prefix.state_dict(), fresh.prior.prefix.state_dict()
+    assert not torch.equal(trained["layers.0.q.weight"], initial["layers.0.q.weight"])
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_interrupted_run_resumes_to_the_same_weights(model_cfg, tmp_path):
+    records = _records(model_cfg)
+    straight = pretrain(records, model_cfg, _cfg(), tmp_path / "straight")
+
+    def interrupt(step, info):
+        if step == 13:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        pretrain(records, model_cfg, _cfg(), tmp_path / "resumed", progress=interrupt)
+    assert [d.name for d in checkpoint_dirs(tmp_path / "resumed")] == ["step_0000005", "step_0000010"]
+    resumed = pretrain(records, model_cfg, _cfg(), tmp_path / "resumed")
+
+    assert resumed.resumed_from == 10 and resumed.steps == 20 and len(resumed.losses) == 10
+    assert resumed.losses == straight.losses[10:]
+    expected = straight.prior.state_dict()
+    for name, tensor in resumed.prior.state_dict().items():
+        assert torch.equal(tensor, expected[name]), name
+    assert [d.name for d in checkpoint_dirs(tmp_path / "resumed")] == ["step_0000015", "step_0000020"]
+
+
+def test_resume_refuses_different_settings(model_cfg, tmp_path):
+    records = _records(model_cfg)
+    pretrain(records, model_cfg, _cfg(steps=5), tmp_path)
+    with pytest.raises(CheckpointError, match="cannot resume.*pretrain"):
+        pretrain(records, model_cfg, _cfg(steps=5, lr=5e-4), tmp_path)
+
+
+def test_the_written_prior_builds_every_method(model_cfg, tmp_path):
+    result = pretrain(_records(model_cfg), model_cfg, _cfg(steps=2), tmp_path, meta={"command": "graft pretrain"})
+    assert load_prior(result.prior_dir).cfg.anchors.enabled
+    for method in ("rl-fm", "rl-cp", "graft-union", "graft"):
+        policy = policy_from_prior(result.prior_dir, method)
+        assert torch.equal(policy.prefix.patch_embed.weight, result.prior.prefix.patch_embed.weight)
+
+
+def test_demo_dataset_pads_the_tail_of_a_terminated_episode(model_cfg):
+    records = _records(model_cfg, episodes=1, length=12)
+    dataset = demo_dataset(records, model_cfg.prefix, horizon=10)
+    assert dataset.num_windows == 12  # a window at every step of a terminated (successful) episode
+    obs, chunks = dataset.batch(torch.tensor([11]))
+    assert chunks.shape == (1, 10, 7)
+    assert torch.equal(chunks[0, -1], torch.from_numpy(records[0].actions[-1]))
+    assert torch.equal(obs.images["side"][0], torch.from_numpy(records[0].observations[11]["images"]["side"]))
+
+
+def test_random_shift_moves_content_and_keeps_pixels():
+    images = torch.arange(2 * 8 * 8 * 3, dtype=torch.int64).remainder(256).to(torch.uint8).reshape(2, 8, 8, 3)
+    generator = torch.Generator().manual_seed(0)
+    shifted = random_shift(images, 2, generator)
+    assert shifted.shape == images.shape and shifted.dtype == torch.uint8
+    assert set(shifted.unique().tolist()) <= set(images.unique().tolist())
+    assert not torch.equal(shifted, images)
+    assert torch.equal(random_shift(images, 0, generator), images)
+
+
+def test_learning_rate_warms_up_then_decays():
+    cfg = PretrainConfig(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1)
+    assert learning_rate(0, cfg) == pytest.approx(0.1)
+    assert learning_rate(9, cfg) == pytest.approx(1.0)
+    assert learning_rate(100, cfg) == pytest.approx(0.1)
+    assert learning_rate(50, cfg) < learning_rate(20, cfg)

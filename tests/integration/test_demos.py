@@ -1,0 +1,46 @@
+"""`graft demos` end to end: scripted-expert demonstrations of a sim task recorded to MCAP and read back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sim
+from console.cli import main
+from console.demo_recorder import record_demos
+from graft_core.episode_log import load_episodes, read_episode_summary
+
+pytestmark = pytest.mark.slow
+
+TASK = "centrifuge_tube_load" if "centrifuge_tube_load" in sim.TASKS else sorted(sim.TASKS)[0]
+
+
+def test_demos_command_records_successful_demonstrations_with_proposals(tmp_path, capsys):
+    out = tmp_path / "demos"
+    code = main(["demos", "--task", TASK, "--n", "2", "--out", str(out), "--image-size", "32", "--patch-size", "8"])
+    assert code == 0
+    assert "2 demonstrations" in capsys.readouterr().out
+
+    records, errors = load_episodes(out)
+    assert errors == [] and len(records) == 2
+    assert len({r.episode_id for r in records}) == 2
+    for record in records:
+        assert record.is_demonstration and record.success and record.terminated and not record.truncated
+        assert record.rewards[-1] == 1.0 and record.rewards[:-1].sum() == 0.0
+        assert record.observations[0]["images"]["side"].shape == (32, 32, 3)
+        assert sorted(record.proposals) == list(range(record.length + 1))  # every frame, s_T included
+        masks = record.proposals[0]
+        assert masks.masks.shape == (2, 4, 16) and masks.valid.shape == (2, 4)
+        assert masks.any_valid and masks.masks[masks.valid].sum() > 0
+        assert record.info["task"] == TASK and record.info["proposals"] == "noisy"
+
+
+def test_recording_resumes_after_the_last_seed(tmp_path):
+    first = record_demos(TASK, 1, tmp_path, seed=5, proposals="none", image_size=32, patch_size=8)
+    again = record_demos(TASK, 2, tmp_path, seed=5, proposals="none", image_size=32, patch_size=8)
+    assert first.recorded == 1 and again.recorded == 1 and len(again.paths) == 2
+    seeds = [read_episode_summary(p).meta["seed"] for p in again.paths]
+    assert seeds[0] == first.seeds[0] and seeds[1] > seeds[0]
+    records, _ = load_episodes(tmp_path)
+    assert all(r.proposals == {} for r in records)
+    assert not np.array_equal(records[0].actions[:5], records[1].actions[:5])  # different layouts and noise
