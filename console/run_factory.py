@@ -21,7 +21,7 @@ from graft_core.learner import Learner
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import FirstOf, OverrideChannel, SimulatedHuman
-from graft_core.runtime.metrics import EpisodeOutcome, read_metrics
+from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics, read_metrics
 from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
 
 # Actions executed per chunk before replanning: the paper's pipette task replans every three.
@@ -117,7 +117,7 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
         expert = sim.make_expert(env, noise=0.0, seed=spec.seed)
         human = SimulatedHuman(env.recoverable, expert.act)
     intervener = FirstOf(channel, human) if human is not None else channel
-    rows = read_metrics(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
+    rows = reconcile_metrics(run_dir / "metrics.jsonl", episodes)
     runtime = AdaptationRuntime(
         env,
         actor,
@@ -133,6 +133,47 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
     for row in rows[-10:]:
         runtime.metrics.window.append(_outcome(row))
     return Run(spec, run_dir, env, runtime, channel, human, cfg)
+
+
+def reconcile_metrics(path: Path, episodes: list) -> list[dict]:
+    """Make the metrics file agree with the finished episode logs, which are the record.
+
+    A crash can fall between an episode's log being finished and its metrics row being written (a row
+    is then rebuilt from the log, with the previous row's clock), or leave rows of no finished episode
+    (they are dropped: that episode runs again). The file is rewritten atomically when it changes.
+    """
+    rows = read_metrics(path) if path.exists() else []
+    by_index = {r["episode"]: r for r in rows if r["episode"] < len(episodes)}
+    metrics, env_steps, wall_s, kept = RunMetrics(None), 0, 0.0, []
+    for index, record in enumerate(episodes):
+        env_steps += record.length
+        row = by_index.get(index)
+        if row is None:
+            intervened = bool(record.interventions.any())
+            outcome = EpisodeOutcome(
+                episode=index,
+                episode_id=record.episode_id,
+                env_steps=env_steps,
+                wall_s=wall_s,
+                length=record.length,
+                success=record.success,
+                autonomous_success=record.success and not intervened,
+                intervened=intervened,
+                intervention_steps=int(record.interventions.sum()),
+                failure_mode=record.info.get("failure_mode"),
+                policy_version=int(record.info.get("policy_version", 0)),
+                seed=-1,
+            )
+            row = metrics.add_episode(outcome, {"rebuilt_from_log": 1.0}, write=False)
+        else:
+            metrics.add_episode(_outcome(row), write=False)
+        wall_s = row["wall_s"]
+        kept.append(row)
+    if kept != rows:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        tmp.replace(path)
+    return kept
 
 
 def _outcome(row: dict) -> EpisodeOutcome:

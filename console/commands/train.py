@@ -19,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--run-dir", type=Path, default=None, help="run folder (default: runs/<task>-<method>-s<seed>)")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN", help="continue the run in this folder")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--demos", type=Path, default=None, help="folder of MCAP demonstrations (default: record 10)")
+    parser.add_argument("--demos", type=Path, default=None, help="folder of MCAP demonstrations (default: record them)")
+    parser.add_argument("--num-demos", type=int, default=10, help="demonstrations the run uses (the paper: 10)")
     parser.add_argument("--prior", type=Path, default=None, help="prior checkpoint folder (default: the shipped prior)")
     parser.add_argument("--updates-per-step", type=float, default=None, help="learner updates per env step (pacing)")
     parser.add_argument("--no-human", action="store_true", help="no simulated human interventions")
@@ -44,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
             "simulated_human": not args.no_human,
             "updates_per_env_step": args.updates_per_step,
             "learner_threads": args.learner_threads,
+            "num_demos": args.num_demos,
         }
         if args.demos is not None:
             spec_kwargs["demos_dir"] = str(args.demos)

@@ -1,0 +1,90 @@
+"""`graft train` end to end on a sim task with a tiny prior: killed mid-run, resumed, nothing lost or doubled."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from graft_core.checkpoint import PriorModel, prior_config, save_prior
+from graft_core.episode_log import list_episode_logs, load_episodes
+from graft_core.runtime.metrics import read_metrics
+from tests.tiny_config import tiny_run_config
+
+pytestmark = pytest.mark.slow
+TASK = "petri_dish_delid"
+
+
+@pytest.fixture(scope="module")
+def tiny_prior_and_demos(tmp_path_factory):
+    from console.demo_recorder import record_demos
+
+    root = tmp_path_factory.mktemp("assets")
+    cfg = prior_config(tiny_run_config("graft").model)
+    save_prior(root / "prior", PriorModel(cfg))
+    record_demos(TASK, 2, root / "demos", seed=0, image_size=cfg.prefix.image_size, patch_size=cfg.prefix.patch_size)
+    return root / "prior", root / "demos"
+
+
+def _train(args: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.Popen(
+        [sys.executable, "-m", "console.cli", "train", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_and_demos, tmp_path):
+    prior, demos = tiny_prior_and_demos
+    run_dir = tmp_path / "run"
+    budget = 450
+    proc = _train(
+        [
+            "--task",
+            TASK,
+            "--method",
+            "graft",
+            "--budget-steps",
+            str(budget),
+            "--run-dir",
+            str(run_dir),
+            "--demos",
+            str(demos),
+            "--num-demos",
+            "2",
+            "--prior",
+            str(prior),
+        ]
+    )
+    deadline = time.monotonic() + 240
+    while not (run_dir / "episodes").exists() or len(list_episode_logs(run_dir / "episodes")) < 2:
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "no episode finished in time"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = [p.name for p in list_episode_logs(run_dir / "episodes")]
+
+    resumed = _train(["--resume", str(run_dir)])
+    output, _ = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, output
+
+    records, errors = load_episodes(run_dir / "episodes")
+    assert not errors
+    names = [p.name for p in list_episode_logs(run_dir / "episodes")]
+    assert names[: len(before)] == before, "episodes finished before the kill were lost or rewritten"
+    assert names == [f"episode_{i:06d}.mcap" for i in range(len(names))]
+    assert len({r.episode_id for r in records}) == len(records)
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    assert [r["episode"] for r in rows] == list(range(len(records)))
+    assert rows[-1]["env_steps"] == sum(r.length for r in records) >= budget
+    assert json.loads((run_dir / "run.json").read_text())["task"] == TASK
+    assert (run_dir / "checkpoints" / "learner.pt").exists()
