@@ -1,0 +1,68 @@
+"""`graft console`: the FastAPI app and the viser view in one process, one run manager, URLs printed at start."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "console",
+        help="open the lab console (dashboard, 3D view, interventions, masks, episode logs)",
+        description="Serve the console: web pages and API on --port, the 3D view (viser) on --viser-port.",
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="address of the web pages and API (default loopback)")
+    parser.add_argument("--port", type=int, default=8000, help="web pages and API port")
+    parser.add_argument("--viser-port", type=int, default=8080, help="3D view port (always bound to 127.0.0.1)")
+    parser.add_argument("--runs-dir", default="runs", help="folder that holds the runs")
+    parser.add_argument("--prior-dir", default=None, help="pretrained prior checkpoint (default: the embedded one)")
+    parser.add_argument("--demos-dir", default=None, help="shared MCAP demonstrations (default: recorded per run)")
+    parser.add_argument("--num-demos", type=int, default=10, help="demonstrations per run")
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="episode length (default: the task's)")
+    parser.add_argument(
+        "--overrides", default="{}", help='run-config tweaks as JSON, e.g. {"replay": {"batch_size": 32}}'
+    )
+    parser.add_argument("--token", default=None, help="access token when serving other hosts (default: generated)")
+    parser.add_argument("--start", action="store_true", help="start a run on the default task right away")
+    parser.add_argument("--simulated-human", action="store_true", help="with --start: the scripted expert steps in")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from console.run_manager import ManagerConfig, RunManager, StartRequest
+    from console.server.app import create_app
+    from console.server.settings import ServerSettings, is_loopback
+    from graft_core.checkpoint import DEFAULT_PRIOR_DIR
+
+    config = ManagerConfig(
+        runs_dir=Path(args.runs_dir),
+        prior_dir=args.prior_dir or str(DEFAULT_PRIOR_DIR),
+        demos_dir=args.demos_dir,
+        num_demos=args.num_demos,
+        max_episode_steps=args.max_episode_steps,
+        overrides=json.loads(args.overrides),
+    )
+    settings = ServerSettings.for_host(args.host, args.port, args.viser_port, args.token)
+    manager = RunManager(config)
+    app = create_app(manager, settings)
+    shown = "127.0.0.1" if is_loopback(args.host) else args.host
+    suffix = f"?token={settings.token}" if settings.token else ""
+    print(f"GRAFT console: dashboard  http://{shown}:{args.port}/{suffix}")
+    print(f"               3D view    http://127.0.0.1:{args.viser_port}/")
+    print(f"               API schema http://{shown}:{args.port}/docs")
+    if settings.token:
+        print(f"               token      {settings.token}  (every data and control route needs it)")
+        print(
+            f"               the 3D view stays on 127.0.0.1: reach it with ssh -L {args.viser_port}:127.0.0.1:"
+            f"{args.viser_port} <this machine>"
+        )
+    if not Path(config.prior_dir, "config.json").is_file():
+        print(f"note: no pretrained prior at {config.prior_dir}; run `graft pretrain` before starting a run")
+    elif args.start:
+        manager.start(StartRequest(simulated_human=args.simulated_human))
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0

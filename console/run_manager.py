@@ -1,0 +1,366 @@
+"""The console's one run manager: owns the running adaptation run, its threads and its environment.
+
+The runtime's episode loop runs in its own thread (`graft-episodes`) and the learner in the runtime's
+learner thread, so web requests and the viser stream never wait on either. Everything the browser
+does to the robot goes through here: start, pause, resume, stop; take over, drive, hand back; mark
+the episode a success or a failure; reset it. A person's verdict is applied by the `LiveEnv` wrapper
+(it ends the episode at the next step and becomes its outcome) and appended to `verdicts.jsonl`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import sim
+from console.run_factory import Run, RunSpec, build_run
+from console.server.demos import record_expert_demos, recorder_installed
+from console.server.live_env import LiveEnv, LiveFrame, Verdict
+from console.server.teleop import Teleop
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR
+from graft_core.config import METHODS
+from graft_core.runtime.interventions import FirstOf
+
+RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+MAX_BUDGET_MIN = 24 * 60
+
+
+class RunError(Exception):
+    """A request the manager refuses; `status` is the HTTP status the API answers with."""
+
+    def __init__(self, message: str, status: int = 409) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class ManagerConfig:
+    """How the console builds runs (tests shrink these)."""
+
+    runs_dir: Path = Path("runs")
+    prior_dir: str = str(DEFAULT_PRIOR_DIR)
+    demos_dir: str | None = None  # shared demonstrations; None: each run records its own
+    num_demos: int = 10
+    realtime_hz: float = 10.0  # console mode: the control loop runs in real time
+    max_episode_steps: int | None = None  # None: the task's default
+    overrides: dict = field(default_factory=dict)  # run-config tweaks passed to RunSpec.overrides
+
+
+@dataclass
+class StartRequest:
+    task: str = "centrifuge_tube_load"
+    method: str = "graft"
+    budget_minutes: float = 45.0
+    simulated_human: bool = False
+    name: str | None = None
+    seed: int = 0
+
+
+class RunManager:
+    """At most one live run at a time; every public method is safe to call from any thread."""
+
+    def __init__(self, config: ManagerConfig) -> None:
+        self.config = config
+        self.config.runs_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
+        self.state = "idle"  # idle, starting, running, paused, stopping, finished, failed
+        self.error: str | None = None
+        self.run: Run | None = None
+        self.live: LiveEnv | None = None
+        self.teleop: Teleop | None = None
+        self.name: str | None = None
+        self.request: StartRequest | None = None
+        self.started_at: float | None = None
+        self._thread: threading.Thread | None = None
+        self._stop_requested = threading.Event()
+        self.listeners: list[Any] = []  # callables(event: str) told about state changes
+
+    # ----- lifecycle -------------------------------------------------------------------------------------
+    def start(self, request: StartRequest) -> dict:
+        self._check_request(request)
+        name = request.name or f"{request.task}-{request.method}-{time.strftime('%Y%m%d-%H%M%S')}"
+        if not RUN_NAME.match(name):
+            raise RunError(f"run name {name!r}: use 1-64 letters, digits, '_', '.' or '-'", 422)
+        with self._lock:
+            if self.state in ("starting", "running", "paused", "stopping"):
+                raise RunError(f"run {self.name!r} is {self.state}; stop it before starting another")
+            self.name, self.request, self.state, self.error = name, request, "starting", None
+            self.run = self.live = self.teleop = None
+            self._stop_requested.clear()
+            self._thread = threading.Thread(target=self._main, name="graft-episodes", daemon=True)
+            self._thread.start()
+        self._notify("state")
+        return self.status()
+
+    def stop(self, wait: float = 30.0) -> dict:
+        with self._lock:
+            if self.state not in ("starting", "running", "paused"):
+                raise RunError(f"no run to stop (state {self.state})")
+            self.state = "stopping"
+            self._stop_requested.set()
+            run, live = self.run, self.live
+        if run is not None:
+            run.runtime.stop()
+        if live is not None:
+            live.release()
+        self._notify("state")
+        thread = self._thread
+        if thread is not None and wait > 0:
+            thread.join(wait)
+        return self.status()
+
+    def pause(self) -> dict:
+        with self._lock:
+            if self.state != "running":
+                raise RunError(f"only a running run can pause (state {self.state})")
+            self.live.pause()
+            self.run.runtime.learner_thread.pause()
+            self.state = "paused"
+        self._notify("state")
+        return self.status()
+
+    def resume(self) -> dict:
+        with self._lock:
+            if self.state != "paused":
+                raise RunError(f"only a paused run can resume (state {self.state})")
+            self.run.runtime.learner_thread.resume()
+            self.live.resume()
+            self.state = "running"
+        self._notify("state")
+        return self.status()
+
+    def _check_request(self, request: StartRequest) -> None:
+        if request.task not in sim.TASKS:
+            raise RunError(f"unknown task {request.task!r}; expected one of {sorted(sim.TASKS)}", 422)
+        if request.method not in METHODS:
+            raise RunError(f"unknown method {request.method!r}; expected one of {sorted(METHODS)}", 422)
+        if not 0 < request.budget_minutes <= MAX_BUDGET_MIN:
+            raise RunError(f"budget_minutes must lie in (0, {MAX_BUDGET_MIN}], got {request.budget_minutes}", 422)
+        if not Path(self.config.prior_dir, "config.json").is_file():
+            raise RunError(f"no pretrained prior at {self.config.prior_dir}: run `graft pretrain` first", 503)
+
+    def _main(self) -> None:
+        request = self.request
+        try:
+            run = self._build(request)
+            with self._lock:
+                if self._stop_requested.is_set():
+                    self.state = "finished"
+                    return
+                self.run = run
+                self.state = "running"
+                self.started_at = time.monotonic()
+            self._notify("state")
+            run.runtime.run(max_seconds=request.budget_minutes * 60, on_episode=lambda row: self._notify("episode"))
+            with self._lock:
+                self.state = "finished"
+        except Exception as err:  # the browser shows it; the console process keeps serving
+            with self._lock:
+                self.state, self.error = "failed", f"{type(err).__name__}: {err}"
+            traceback.print_exc()
+        finally:
+            if self.live is not None:
+                self.live.close()
+            self._notify("state")
+
+    def _build(self, request: StartRequest) -> Run:
+        cfg = self.config
+        run_dir = cfg.runs_dir / self.name
+        spec = RunSpec(
+            task=request.task,
+            method=request.method,
+            seed=request.seed,
+            prior_dir=cfg.prior_dir,
+            demos_dir=cfg.demos_dir,
+            num_demos=cfg.num_demos,
+            simulated_human=request.simulated_human,
+            realtime_hz=cfg.realtime_hz,
+            overrides=cfg.overrides,
+        )
+        if cfg.demos_dir is None and not recorder_installed():
+            record_expert_demos(
+                request.task, cfg.num_demos, run_dir / "demos", 10_000 + request.seed, cfg.prior_dir, None
+            )
+        run = build_run(spec, run_dir)
+        if cfg.max_episode_steps is not None:
+            run.env.max_steps = cfg.max_episode_steps
+        period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None
+        live = LiveEnv(run.env, period)
+        teleop = Teleop(run.channel)
+        run.runtime.env = live
+        # A person before the simulated human, exactly as the factory orders the plain channel.
+        run.runtime.intervener = FirstOf(teleop, run.human) if run.human is not None else teleop
+        with self._lock:
+            self.live, self.teleop = live, teleop
+        return run
+
+    # ----- intervention ----------------------------------------------------------------------------------
+    def _live_run(self) -> tuple[Run, LiveEnv, Teleop]:
+        with self._lock:
+            if self.state not in ("running", "paused") or self.run is None:
+                raise RunError(f"no live run (state {self.state})")
+            return self.run, self.live, self.teleop
+
+    def take_over(self, owner: str) -> dict:
+        _, live, teleop = self._live_run()
+        frame = live.frame
+        gripper = 1.0 if frame is None else float(getattr(live.env, "gripper_command", 1.0))
+        self._guard(teleop.take_over, owner, gripper)
+        self._notify("driver")
+        return self.driver()
+
+    def hand_back(self, owner: str) -> dict:
+        _, _, teleop = self._live_run()
+        self._guard(teleop.hand_back, owner)
+        self._notify("driver")
+        return self.driver()
+
+    def command(self, owner: str, action: np.ndarray) -> dict:
+        _, _, teleop = self._live_run()
+        self._guard(teleop.command, owner, action)
+        return self.driver()
+
+    def set_goal(self, owner: str, pos: np.ndarray, quat_wxyz: np.ndarray | None) -> dict:
+        _, _, teleop = self._live_run()
+        self._guard(teleop.set_goal, owner, pos, quat_wxyz)
+        return self.driver()
+
+    def set_gripper(self, owner: str, value: float) -> dict:
+        _, _, teleop = self._live_run()
+        self._guard(teleop.set_gripper, owner, value)
+        return self.driver()
+
+    def mark(self, owner: str, success: bool) -> dict:
+        run, live, teleop = self._live_run()
+        if teleop.owner not in (None, owner):
+            raise RunError(f"{teleop.owner} is driving the robot; only they can judge this episode")
+        live.set_verdict(Verdict(bool(success), owner))
+        record = {
+            "episode": run.runtime.episode_index,
+            "success": bool(success),
+            "by": owner,
+            "wall_time": time.time(),
+        }
+        with (run.run_dir / "verdicts.jsonl").open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        self._notify("verdict")
+        return record
+
+    def reset_episode(self, owner: str) -> dict:
+        run, _, teleop = self._live_run()
+        if teleop.owner not in (None, owner):
+            raise RunError(f"{teleop.owner} is driving the robot; only they can reset the episode")
+        run.runtime.request_reset()
+        return {"episode": run.runtime.episode_index, "reset": True}
+
+    def driver(self) -> dict:
+        teleop = self.teleop
+        return {"owner": None if teleop is None else teleop.owner}
+
+    @staticmethod
+    def _guard(fn: Any, *args: Any) -> None:
+        try:
+            fn(*args)
+        except PermissionError as err:
+            raise RunError(str(err), 409) from err
+        except ValueError as err:
+            raise RunError(str(err), 422) from err
+
+    # ----- reading -----------------------------------------------------------------------------------------
+    @property
+    def frame(self) -> LiveFrame | None:
+        live = self.live
+        return None if live is None else live.frame
+
+    def status(self) -> dict:
+        with self._lock:
+            run, live, state, request = self.run, self.live, self.state, self.request
+        status: dict[str, Any] = {
+            "state": state,
+            "run": self.name,
+            "error": self.error,
+            "request": None if request is None else dataclasses.asdict(request),
+            "driver": self.driver()["owner"],
+        }
+        if run is not None:
+            runtime = run.runtime
+            status.update(
+                episode=runtime.episode_index,
+                env_steps=runtime.env_steps,
+                wall_s=runtime.wall_s,
+                policy_version=runtime.actor.policy_version,
+                rolling=runtime.metrics.rolling(),
+                learner=runtime.learner_thread.stats(),
+                replay=runtime.learner.buffers.sizes(),
+                views=list(run.config.model.prefix.views),
+                patch_grid=run.config.model.prefix.image_size // run.config.model.prefix.patch_size,
+            )
+        if live is not None:
+            frame = live.frame
+            status["episode_step"] = None if frame is None else frame.episode_step
+            status["control"] = control_figures(live)
+        return status
+
+    def history(self) -> list[dict]:
+        run = self.run
+        return [] if run is None else list(run.runtime.metrics.history)
+
+    def list_runs(self) -> list[dict]:
+        runs = []
+        for spec_path in sorted(self.config.runs_dir.glob("*/run.json")):
+            try:
+                spec = json.loads(spec_path.read_text())
+            except (OSError, ValueError):
+                continue
+            episodes = spec_path.parent / "episodes"
+            count = len(list(episodes.glob("*.mcap"))) if episodes.is_dir() else 0
+            name = spec_path.parent.name
+            live = self.state if name == self.name else "stopped"
+            runs.append(
+                {"name": name, "task": spec.get("task"), "method": spec.get("method"), "episodes": count, "state": live}
+            )
+        return runs
+
+    def run_dir(self, name: str) -> Path:
+        if not RUN_NAME.match(name):
+            raise RunError(f"bad run name {name!r}", 422)
+        path = self.config.runs_dir / name
+        if not (path / "run.json").is_file():
+            raise RunError(f"unknown run {name!r}", 404)
+        return path
+
+    def live_buffers(self, name: str) -> Any:
+        """The replay buffers of `name` if it is the live run (masks saved there reach the learner)."""
+        with self._lock:
+            if self.run is not None and self.name == name and self.state in ("running", "paused"):
+                return self.run.runtime.learner.buffers
+        return None
+
+    def _notify(self, event: str) -> None:
+        for listener in list(self.listeners):
+            try:
+                listener(event)
+            except Exception:  # a broken viewer must not stop the run
+                traceback.print_exc()
+
+
+def control_figures(live: LiveEnv) -> dict[str, float]:
+    """Achieved control rate and step-period percentiles over the recent steps (ms)."""
+    periods = np.asarray(live.step_periods, dtype=np.float64)
+    if periods.size == 0:
+        return {"rate_hz": 0.0, "p50_ms": 0.0, "p99_ms": 0.0, "samples": 0}
+    return {
+        "rate_hz": float(1.0 / periods.mean()),
+        "p50_ms": float(np.percentile(periods, 50) * 1e3),
+        "p99_ms": float(np.percentile(periods, 99) * 1e3),
+        "samples": int(periods.size),
+    }

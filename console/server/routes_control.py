@@ -1,0 +1,57 @@
+"""Intervention routes: take over, drive (actions, goal pose, gripper), hand back, mark, reset.
+
+The caller is named by the `X-Graft-Owner` header; only the owner who took over may drive or hand
+back, so two people cannot drive at once (409 for the second).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request
+
+from console.server.auth import owner_of, require_token
+from console.server.routes_runs import manager
+from console.server.schemas import ActionBody, GoalBody, GripperBody, MarkBody
+
+router = APIRouter(prefix="/api/control", tags=["control"], dependencies=[Depends(require_token)])
+
+
+@router.get("/driver", summary="who drives the robot (null: the policy)")
+def driver(request: Request) -> dict:
+    return manager(request).driver()
+
+
+@router.post("/take-over", summary="the policy stops acting; the robot holds until commanded")
+def take_over(request: Request) -> dict:
+    return manager(request).take_over(owner_of(request))
+
+
+@router.post("/hand-back", summary="control returns to the policy")
+def hand_back(request: Request) -> dict:
+    return manager(request).hand_back(owner_of(request))
+
+
+@router.post("/action", summary="one normalised delta action, executed at the next control step (h = 1)")
+def action(body: ActionBody, request: Request) -> dict:
+    return manager(request).command(owner_of(request), np.asarray(body.action, dtype=np.float64))
+
+
+@router.post("/goal", summary="drive the TCP towards a goal pose, one clipped delta action per step")
+def goal(body: GoalBody, request: Request) -> dict:
+    wxyz = None if body.wxyz is None else np.asarray(body.wxyz)
+    return manager(request).set_goal(owner_of(request), np.asarray(body.position), wxyz)
+
+
+@router.post("/gripper", summary="set the gripper command (-1 closed .. +1 open)")
+def gripper(body: GripperBody, request: Request) -> dict:
+    return manager(request).set_gripper(owner_of(request), body.value)
+
+
+@router.post("/mark", summary="the person's verdict: ends the episode with this outcome")
+def mark(body: MarkBody, request: Request) -> dict:
+    return manager(request).mark(owner_of(request), body.success)
+
+
+@router.post("/reset", summary="end the running episode now (kept, as truncated) and start the next")
+def reset(request: Request) -> dict:
+    return manager(request).reset_episode(owner_of(request))

@@ -1,0 +1,90 @@
+"""Proposal-mask routes: read an episode's masks, save edited ones into its log and into the live run's replay.
+
+Saving replaces the episode's whole set (frames left out lose their masks), writes it into the MCAP
+log (update_proposals) and, when the run is live, into replay (ReplayBuffers.set_proposals), which is
+what the learner's grounding update samples from the next iteration on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException, Request
+
+from console.server import episodes as eps
+from console.server.auth import require_token
+from console.server.routes_episodes import loaded
+from console.server.routes_runs import manager
+from console.server.schemas import ProposalsBody
+from graft_core.episode_log import update_proposals
+from graft_core.replay.windows import frame_key
+from graft_core.types import ProposalMasks
+
+router = APIRouter(prefix="/api/runs/{run}/{kind}/{name}", tags=["masks"], dependencies=[Depends(require_token)])
+
+
+@router.get("/proposals", summary="the episode's proposal masks: frame -> (V, K, P) coverage and (V, K) validity")
+def get_proposals(run: str, kind: str, name: str, request: Request) -> dict:
+    _, ep = loaded(request, run, kind, name)
+    shape = eps.mask_shape(manager(request).run_dir(run), list(ep.meta["views"]))
+    return {
+        "views": list(shape.views),
+        "max_proposals": shape.proposals,
+        "patches": shape.patches,
+        "grid": shape.grid,
+        "frames": {
+            str(t): {"masks": m.masks.round(4).tolist(), "valid": m.valid.tolist()}
+            for t, m in sorted(ep.record.proposals.items())
+        },
+    }
+
+
+def _check(frames: dict, shape: eps.MaskShape, length: int) -> dict[int, ProposalMasks]:
+    """Every frame's masks as ProposalMasks, or a 422 naming the first thing that is wrong."""
+    want = (len(shape.views), shape.proposals, shape.patches)
+    out = {}
+    for t, fm in frames.items():
+        if not 0 <= t <= length:
+            raise HTTPException(422, f"frame {t} is outside 0..{length}")
+        masks = np.asarray(fm.masks, dtype=np.float32) if fm.masks else np.zeros((0,), np.float32)
+        valid = np.asarray(fm.valid, dtype=bool) if fm.valid else np.zeros((0,), bool)
+        if masks.shape != want:
+            raise HTTPException(
+                422, f"frame {t}: masks have shape {list(masks.shape)}, expected (V, K, P) = {list(want)}"
+            )
+        if valid.shape != want[:2]:
+            raise HTTPException(
+                422, f"frame {t}: valid has shape {list(valid.shape)}, expected (V, K) = {list(want[:2])}"
+            )
+        if not np.all(np.isfinite(masks)) or masks.min() < 0 or masks.max() > 1:
+            raise HTTPException(422, f"frame {t}: mask values are patch coverage in [0, 1]")
+        out[t] = ProposalMasks(masks=masks, valid=valid)
+    return out
+
+
+@router.put("/proposals", summary="save the episode's masks: into its log, and into the live run's replay")
+def put_proposals(run: str, kind: str, name: str, body: ProposalsBody, request: Request) -> dict:
+    path, ep = loaded(request, run, kind, name)
+    shape = eps.mask_shape(manager(request).run_dir(run), list(ep.meta["views"]))
+    proposals = _check(body.frames, shape, int(ep.meta["length"]))
+    update_proposals(path, proposals)
+    request.app.state.episode_cache.forget(path)
+    live = manager(request).live_buffers(run)
+    in_replay = 0
+    if live is not None:
+        episode_id = ep.record.episode_id
+        blank = ProposalMasks(
+            np.zeros((len(shape.views), shape.proposals, shape.patches), np.float32),
+            np.zeros((len(shape.views), shape.proposals), bool),
+        )
+        # Frames that lost their masks stop supervising too.
+        for t in sorted(set(ep.record.proposals) | set(proposals)):
+            key = frame_key(episode_id, t)
+            if key in live.frames:
+                live.set_proposals(key, proposals.get(t, blank))
+                in_replay += 1
+    return {
+        "saved_frames": sorted(proposals),
+        "replay_frames_updated": in_replay,
+        "live": live is not None,
+        "proposal_valid_demo_windows": None if live is None else live.proposal_valid_demo_count,
+    }

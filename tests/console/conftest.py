@@ -1,0 +1,28 @@
+"""Fixtures of the console API tests: one live tiny run shared by the module, served by a TestClient."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from console.run_manager import StartRequest
+from console.server.app import create_app
+from console.server.settings import ServerSettings
+from tests.console.helpers import tiny_manager, wait_for, wait_running
+
+
+@pytest.fixture(scope="package")
+def console_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("console")
+
+
+@pytest.fixture(scope="package")
+def live(console_root):
+    """(client, manager) with a run live; its first episode has finished."""
+    manager = tiny_manager(console_root)
+    app = create_app(manager, ServerSettings(), with_viewer=False)
+    with TestClient(app) as client:
+        manager.start(StartRequest(budget_minutes=30, name="live"))
+        wait_running(manager)
+        wait_for(lambda: manager.status().get("episode", 0) >= 1, 60)
+        yield client, manager

@@ -1,0 +1,53 @@
+"""Shared set-up of the console tests: a tiny random-weight prior and a manager whose episodes last seconds."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from console.run_manager import ManagerConfig, RunManager
+from graft_core.checkpoint import PriorModel, save_prior
+from tests.tiny_config import tiny_run_config
+
+EPISODE_STEPS = 25
+# Learning starts after two short episodes, publishes often and runs the grounding update every other iteration.
+OVERRIDES = {
+    "replay": {"batch_size": 8, "min_online_windows": 10},
+    "learner": {"publish_period": 2},
+    "grounding": {"period": 2},
+}
+
+
+def tiny_prior(directory: Path) -> Path:
+    if not (directory / "config.json").is_file():
+        save_prior(directory, PriorModel(tiny_run_config().model))
+    return directory
+
+
+def tiny_manager(root: Path, realtime_hz: float = 10.0) -> RunManager:
+    prior = tiny_prior(root / "prior")
+    return RunManager(
+        ManagerConfig(
+            runs_dir=root / "runs",
+            prior_dir=str(prior),
+            num_demos=2,
+            realtime_hz=realtime_hz,
+            max_episode_steps=EPISODE_STEPS,
+            overrides=OVERRIDES,
+        )
+    )
+
+
+def wait_for(predicate, timeout: float = 60.0, period: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period)
+    raise TimeoutError("condition not met in time")
+
+
+def wait_running(manager: RunManager, timeout: float = 120.0) -> None:
+    wait_for(lambda: manager.state in ("running", "failed") and manager.frame is not None, timeout)
+    assert manager.state == "running", manager.error

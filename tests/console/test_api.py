@@ -1,0 +1,287 @@
+"""Console API: every bad input gets a 4xx saying what is wrong and changes nothing; the good paths do what they say."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from console.server.app import create_app
+from console.server.settings import ServerSettings
+from graft_core.episode_log import read_episode, read_proposals
+from graft_core.replay.windows import frame_key
+from tests.console.helpers import tiny_manager, wait_for
+
+ALICE, BOB = {"X-Graft-Owner": "alice"}, {"X-Graft-Owner": "bob"}
+
+
+def detail(response) -> str:
+    body = response.json()["detail"]
+    return body if isinstance(body, str) else str(body)
+
+
+def test_openapi_lists_the_routes(live):
+    client, _ = live
+    paths = client.get("/openapi.json").json()["paths"]
+    for path in (
+        "/api/status",
+        "/api/runs",
+        "/api/control/take-over",
+        "/api/control/action",
+        "/api/control/mark",
+        "/api/runs/{run}/{kind}",
+        "/api/runs/{run}/{kind}/{name}/mcap",
+        "/api/runs/{run}/{kind}/{name}/proposals",
+        "/api/runs/{run}/{kind}/{name}/rrd",
+    ):
+        assert path in paths, path
+
+
+@pytest.mark.parametrize(
+    ("body", "words"),
+    [
+        ({"task": "no_such_task"}, "unknown task"),
+        ({"method": "ppo"}, "unknown method"),
+        ({"budget_minutes": 0}, "greater than 0"),
+        ({"budget_minutes": 1e9}, "budget_minutes"),
+        ({"name": "../escape"}, "run name"),
+    ],
+)
+def test_start_rejects_bad_requests(live, body, words):
+    client, manager = live
+    before = manager.name
+    response = client.post("/api/runs", json=body)
+    assert response.status_code == 422
+    assert words in detail(response)
+    assert manager.name == before and manager.state == "running", manager.error
+
+
+def test_a_second_run_cannot_start_while_one_is_live(live):
+    client, manager = live
+    response = client.post("/api/runs", json={"name": "another"})
+    assert response.status_code == 409 and "stop it" in detail(response)
+    assert manager.name == "live"
+
+
+@pytest.mark.parametrize(
+    ("action", "status", "words"),
+    [
+        ([0.0] * 6, 422, "at least 7"),
+        ([0.0] * 8, 422, "at most 7"),
+        ([2.0, 0, 0, 0, 0, 0, 1], 422, "[-1, 1]"),
+        (["x"] * 7, 422, "number"),
+    ],
+)
+def test_actions_are_validated(live, action, status, words):
+    client, manager = live
+    assert client.post("/api/control/take-over", headers=ALICE).status_code == 200
+    try:
+        response = client.post("/api/control/action", json={"action": action}, headers=ALICE)
+        assert response.status_code == status
+        assert words in detail(response)
+    finally:
+        assert client.post("/api/control/hand-back", headers=ALICE).status_code == 200
+    assert manager.driver()["owner"] is None
+
+
+def test_only_one_person_drives(live):
+    client, manager = live
+    assert client.post("/api/control/take-over", headers=ALICE).json()["owner"] == "alice"
+    try:
+        for path, body in (("take-over", None), ("action", {"action": [0.0] * 7}), ("hand-back", None)):
+            response = client.post(f"/api/control/{path}", json=body, headers=BOB)
+            assert response.status_code == 409, path
+            assert "alice" in detail(response) or "take over" in detail(response)
+        assert client.post("/api/control/goal", json={"position": [0.4, 0, 0.2]}, headers=BOB).status_code == 409
+        assert client.post("/api/control/mark", json={"success": True}, headers=BOB).status_code == 409
+        assert manager.driver()["owner"] == "alice"
+    finally:
+        client.post("/api/control/hand-back", headers=ALICE)
+
+
+def test_bad_goal_and_gripper(live):
+    client, _ = live
+    client.post("/api/control/take-over", headers=ALICE)
+    try:
+        assert client.post("/api/control/goal", json={"position": [0.4, 0]}, headers=ALICE).status_code == 422
+        response = client.post(
+            "/api/control/goal", json={"position": [0.4, 0, 0.2], "wxyz": [0, 0, 0, 0]}, headers=ALICE
+        )
+        assert response.status_code == 422 and "quaternion" in detail(response)
+        response = client.post("/api/control/gripper", json={"value": 3}, headers=ALICE)
+        assert response.status_code == 422 and "[-1, 1]" in detail(response)
+    finally:
+        client.post("/api/control/hand-back", headers=ALICE)
+
+
+def test_bad_owner_header(live):
+    client, _ = live
+    response = client.post("/api/control/take-over", headers={"X-Graft-Owner": "a b/c"})
+    assert response.status_code == 422 and "X-Graft-Owner" in detail(response)
+
+
+def test_unknown_runs_episodes_frames(live):
+    client, _ = live
+    assert client.get("/api/runs/nope/episodes").status_code == 404
+    assert client.get("/api/runs/live/videos").status_code == 404
+    assert client.get("/api/runs/live/episodes/episode_999999/mcap").status_code == 404
+    assert client.get("/api/runs/live/episodes/..%2Frun.json/mcap").status_code == 404
+    demos = client.get("/api/runs/live/demos").json()["episodes"]
+    name = demos[0]["name"]
+    response = client.get(f"/api/runs/live/demos/{name}/frames/100000/side.png")
+    assert response.status_code == 404 and "outside" in detail(response)
+    response = client.get(f"/api/runs/live/demos/{name}/frames/0/top.png")
+    assert response.status_code == 404 and "unknown view" in detail(response)
+    assert client.get(f"/api/runs/live/demos/{name}/frames/0/side.png").headers["content-type"] == "image/png"
+
+
+def _demo(client):
+    name = client.get("/api/runs/live/demos").json()["episodes"][0]["name"]
+    info = client.get(f"/api/runs/live/demos/{name}").json()
+    return name, info
+
+
+def test_bad_masks_change_nothing(live, console_root):
+    client, _ = live
+    name, info = _demo(client)
+    path = console_root / "runs" / "live" / "demos" / f"{name}.mcap"
+    before = read_proposals(path)
+    v, k, p = len(info["views"]), info["max_proposals"], info["grid"] ** 2
+    good = np.zeros((v, k, p)).tolist()
+    cases = [
+        ({"0": {"masks": np.zeros((v, k, p + 1)).tolist(), "valid": [[False] * k] * v}}, "expected (V, K, P)"),
+        ({"0": {"masks": good, "valid": [[False] * (k + 1)] * v}}, "expected (V, K)"),
+        ({"0": {"masks": (np.ones((v, k, p)) * 2).tolist(), "valid": [[True] * k] * v}}, "[0, 1]"),
+        ({str(info["frames"] + 5): {"masks": good, "valid": [[False] * k] * v}}, "outside"),
+    ]
+    for frames, words in cases:
+        response = client.put(f"/api/runs/live/demos/{name}/proposals", json={"frames": frames})
+        assert response.status_code == 422, words
+        assert words in detail(response)
+    assert client.put("/api/runs/live/demos/nope/proposals", json={"frames": {}}).status_code == 404
+    after = read_proposals(path)
+    assert sorted(after) == sorted(before)
+    assert all(np.array_equal(after[t].masks, before[t].masks) for t in before)
+
+
+def test_oversized_upload_is_refused(live, console_root):
+    client, manager = live
+    name, _ = _demo(client)
+    path = console_root / "runs" / "live" / "demos" / f"{name}.mcap"
+    stamp = path.stat().st_mtime_ns
+    limit = client.app.state.settings.max_upload_bytes
+    response = client.put(
+        f"/api/runs/live/demos/{name}/proposals",
+        content=b"{" + b" " * (limit + 10) + b"}",
+        headers={"content-type": "application/json"},
+    )
+    assert response.status_code == 413 and "limit" in detail(response)
+    assert path.stat().st_mtime_ns == stamp
+
+
+def test_saved_masks_reach_the_log_and_the_learner(live, console_root):
+    client, manager = live
+    name, info = _demo(client)
+    v, k, p = len(info["views"]), info["max_proposals"], info["grid"] ** 2
+    masks = np.zeros((v, k, p), np.float32)
+    masks[0, 0, :3] = 1.0
+    masks[1, 1, 5] = 0.5
+    valid = np.zeros((v, k), bool)
+    valid[0, 0] = valid[1, 1] = True
+    body = {"frames": {"1": {"masks": masks.tolist(), "valid": valid.tolist()}}}
+    response = client.put(f"/api/runs/live/demos/{name}/proposals", json=body)
+    assert response.status_code == 200, response.text
+    assert response.json()["live"] and response.json()["replay_frames_updated"] >= 1
+    saved = read_proposals(console_root / "runs" / "live" / "demos" / f"{name}.mcap")
+    assert sorted(saved) == [1] and np.array_equal(saved[1].masks, masks)
+    buffers = manager.run.runtime.learner.buffers
+    stored = buffers.frames.proposal_masks(frame_key(info["episode_id"], 1))
+    assert np.array_equal(stored.masks, masks) and np.array_equal(stored.valid, valid)
+    # The frames that lost their masks stop supervising the anchors.
+    dropped = [t for t in info["proposal_frames"] if t != 1]
+    if dropped:
+        assert not buffers.frames.proposal_masks(frame_key(info["episode_id"], dropped[0])).any_valid
+    got = client.get(f"/api/runs/live/demos/{name}/proposals").json()["frames"]
+    assert list(got) == ["1"]
+
+
+def test_takeover_steps_carry_h1_in_the_log(live, console_root):
+    client, manager = live
+    start_episode = manager.status()["episode"]
+    wait_for(lambda: manager.status()["episode"] > start_episode, 30)  # a fresh episode from its first step
+    episode = manager.status()["episode"]
+    wait_for(lambda: manager.status()["episode"] == episode and 3 <= manager.frame.episode_step <= 8, 10, 0.01)
+    client.post("/api/control/take-over", headers=ALICE)
+    sent = []
+    for i in range(4):
+        seq = manager.frame.seq
+        action = [0.3, -0.2 * (i % 2), 0.0, 0.0, 0.0, 0.0, 1.0]
+        assert client.post("/api/control/action", json={"action": action}, headers=ALICE).status_code == 200
+        sent.append(action)
+        wait_for(lambda s=seq: manager.frame.seq > s, 5)
+    client.post("/api/control/hand-back", headers=ALICE)
+    driven = manager.teleop.driven_steps
+    wait_for(lambda: manager.status()["episode"] > episode, 30)
+    log = console_root / "runs" / "live" / "episodes" / f"episode_{episode:06d}.mcap"
+    record = read_episode(log).record
+    h = record.interventions
+    steps = np.flatnonzero(h)
+    assert steps.size >= len(sent)
+    assert np.all(np.diff(steps) == 1), "the driven steps are one contiguous block"
+    assert h.sum() <= driven
+    executed = record.actions[steps]
+    for action in sent:
+        assert np.any(np.all(np.isclose(executed, action, atol=1e-6), axis=1)), action
+    # Steps not driven are the policy's.
+    assert not h[: steps[0]].any() and not h[steps[-1] + 1 :].any()
+
+
+def test_mark_success_ends_the_episode_with_that_outcome(live):
+    client, manager = live
+    episode = manager.status()["episode"]
+    response = client.post("/api/control/mark", json={"success": True}, headers=ALICE)
+    assert response.status_code == 200
+    wait_for(lambda: manager.status()["episode"] > episode, 10)
+    row = [r for r in manager.history() if r["episode"] == episode][0]
+    assert row["success"] and row["autonomous_success"] and row["length"] < 25
+    rows = client.get("/api/runs/live/episodes").json()["episodes"]
+    assert [r for r in rows if r["name"] == f"episode_{episode:06d}"][0]["success"]
+
+
+def test_mcap_download_reads_back(live, tmp_path):
+    client, _ = live
+    rows = client.get("/api/runs/live/episodes").json()["episodes"]
+    response = client.get(f"/api/runs/live/episodes/{rows[0]['name']}/mcap")
+    assert response.status_code == 200
+    out = tmp_path / "download.mcap"
+    out.write_bytes(response.content)
+    assert read_episode(out).record.actions.shape == (rows[0]["length"], 7)
+
+
+def test_token_guards_data_and_control(tmp_path):
+    manager = tiny_manager(tmp_path)
+    settings = ServerSettings.for_host("0.0.0.0", 8000, 8080)
+    assert settings.token
+    with TestClient(create_app(manager, settings, with_viewer=False)) as client:
+        assert client.get("/api/health").status_code == 200
+        for method, path in (("get", "/api/status"), ("get", "/api/runs"), ("post", "/api/control/take-over")):
+            response = getattr(client, method)(path)
+            assert response.status_code == 401 and "token" in detail(response)
+        assert client.get("/api/status", headers={"Authorization": f"Bearer {settings.token}"}).status_code == 200
+        assert client.get(f"/api/status?token={settings.token}").status_code == 200
+        assert client.get("/api/status?token=wrong").status_code == 401
+        with pytest.raises(WebSocketDisconnect):
+            with client.websocket_connect("/ws") as ws:
+                ws.receive_text()
+        with client.websocket_connect(f"/ws?token={settings.token}") as ws:
+            assert '"status"' in ws.receive_text()
+
+
+def test_control_without_a_live_run(tmp_path):
+    manager = tiny_manager(tmp_path)
+    with TestClient(create_app(manager, ServerSettings(), with_viewer=False)) as client:
+        response = client.post("/api/control/take-over")
+        assert response.status_code == 409 and "no live run" in detail(response)
+        assert client.post("/api/run/pause").status_code == 409
+        assert client.post("/api/run/stop").status_code == 409
