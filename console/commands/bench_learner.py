@@ -8,12 +8,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--steps", type=int, default=60, help="learner steps per configuration (the paper used 1000)"
-    )
-    parser.add_argument(
-        "--batch-size", type=int, default=64, help="windows per learner batch (half online, half demo)"
-    )
+    parser.add_argument("--steps", type=int, default=60, help="learner steps per configuration (the paper used 1000)")
+    parser.add_argument("--batch-size", type=int, default=64, help="windows per learner batch (half online, half demo)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads for the learner")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
@@ -22,7 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from graft_core.bench.learner_bench import format_learner_table, run_learner_benchmark
 
-    result = run_learner_benchmark(args.steps, args.batch_size, args.threads, args.seed)
+    def on_row(row) -> None:
+        print(f"  done: {row.method} cache {row.cache}: {row.steady_steps_per_s:.3f} steady steps/s", flush=True)
+
+    result = run_learner_benchmark(args.steps, args.batch_size, args.threads, args.seed, on_row)
     print(format_learner_table(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -98,9 +98,15 @@ def run_config(method: str, cache: str, steps: int, batch_size: int, seed: int =
     )
 
 
-def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, seed: int = 0) -> dict:
+def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, seed: int = 0, on_row=None) -> dict:
+    """All six configurations; `on_row(BenchRow)` is called as each one finishes."""
     torch.set_num_threads(threads)
-    rows = [run_config(m, c, steps, batch_size, seed) for m in ("rl-fm", "rl-cp") for c in ("off", "on", "resident")]
+    rows = []
+    for method in ("rl-fm", "rl-cp"):
+        for cache in ("off", "on", "resident"):
+            rows.append(run_config(method, cache, steps, batch_size, seed))
+            if on_row is not None:
+                on_row(rows[-1])
     by = {(r.method, r.cache): r for r in rows}
 
     def speed(m: str, c: str) -> float:
