@@ -8,11 +8,14 @@ import viser
 from console.viewer.camera_stream import CameraStream, OverlayFrame
 from console.viewer.overlay import anchor_colour_hex
 
+DISPLAY_SIZE = 256  # px: small camera images are enlarged (nearest) so patches stay crisp in the panel
+
 
 class CameraPanel:
     def __init__(self, server: viser.ViserServer, stream: CameraStream, views: tuple[str, ...], image_size: int):
         self.server, self.stream, self.views = server, stream, views
-        blank = np.zeros((image_size, image_size, 3), np.uint8)
+        self.scale = max(1, DISPLAY_SIZE // image_size)
+        blank = np.zeros((image_size * self.scale, image_size * self.scale, 3), np.uint8)
         self.images: dict[str, viser.GuiImageHandle] = {}
         self._toggles: dict[str, list[viser.GuiCheckboxHandle]] = {}
         with server.gui.add_folder("Cameras and attention", order=10):
@@ -69,7 +72,8 @@ class CameraPanel:
                 self.kind.content = text
         for view, handle in self.images.items():
             if view in overlay.images:
-                handle.image = overlay.images[view]
+                image = overlay.images[view]
+                handle.image = image.repeat(self.scale, 0).repeat(self.scale, 1) if self.scale > 1 else image
 
 
 def populate_camera_panel(

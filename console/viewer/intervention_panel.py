@@ -82,13 +82,19 @@ class InterventionPanel:
         driver = self.manager.driver()["owner"]
         mine = driver == self.owner
         text = "Driver: **you**" if mine else ("Driver: **policy**" if driver is None else f"Driver: **{driver}**")
-        if self.driver.content != text:
-            self.driver.content = text
-        self.take.disabled = driver is not None
-        self.back.disabled = not mine
-        self.open.disabled = self.close.disabled = not mine
-        self.gizmo.visible = mine
-        self.pause.label = "Resume run" if self.manager.state == "paused" else "Pause run"
+        # Only changed properties are sent: every assignment re-renders the control in each browser.
+        _set(self.driver, "content", text)
+        _set(self.take, "disabled", driver is not None)
+        _set(self.back, "disabled", not mine)
+        _set(self.open, "disabled", not mine)
+        _set(self.close, "disabled", not mine)
+        _set(self.gizmo, "visible", mine)
+        _set(self.pause, "label", "Resume run" if self.manager.state == "paused" else "Pause run")
+
+
+def _set(handle, name: str, value) -> None:
+    if getattr(handle, name) != value:
+        setattr(handle, name, value)
 
 
 def populate_intervention_panel(client: viser.ClientHandle, manager: RunManager) -> InterventionPanel:

@@ -29,13 +29,18 @@ class SceneView:
 
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
-        self._geoms: list[tuple[str, viser.SceneNodeHandle]] = []
+        self._geoms: list[tuple[int, viser.SceneNodeHandle]] = []  # (index in frame.geoms, node)
         self._signature: tuple | None = None
         self._frustums: dict[str, viser.CameraFrustumHandle] = {}
         self.tcp_frame = server.scene.add_frame("/tcp", axes_length=0.06, axes_radius=0.003, origin_radius=0.006)
         self.target = server.scene.add_icosphere("/tcp_target", radius=0.004, color=(255, 60, 60))
         server.scene.add_grid("/ground", width=1.5, height=1.5, cell_size=0.05, position=(0.4, 0.0, -0.001))
         server.scene.set_up_direction("+z")
+        # The default image-based light washes out the pale lab colours; a dimmer one keeps their contrast.
+        server.scene.configure_environment_map(environment_intensity=0.4)
+        # Look at the workspace from the front-left, about where a person stands at the bench.
+        server.initial_camera.position = (0.95, -0.75, 0.6)
+        server.initial_camera.look_at = (0.42, 0.0, 0.08)
 
     def update(self, frame: LiveFrame, images: dict[str, np.ndarray] | None = None) -> None:
         signature = tuple((g.name, g.body, g.kind, g.size) for g in frame.geoms)
@@ -43,7 +48,8 @@ class SceneView:
             self._rebuild(frame.geoms)
             self._signature = signature
         with self.server.atomic():
-            for (_, handle), geom in zip(self._geoms, frame.geoms, strict=True):
+            for i, handle in self._geoms:
+                geom = frame.geoms[i]
                 handle.position = geom.pos_world
                 handle.wxyz = geom.quat_wxyz
             self.tcp_frame.position = frame.tcp_pos
@@ -71,8 +77,10 @@ class SceneView:
             handle.remove()
         self._geoms = []
         for i, geom in enumerate(geoms):
+            if geom.kind == "plane":
+                continue  # the floor: the grid stands in for it and keeps the workspace in view
             name = _node_name(i, geom)
-            self._geoms.append((name, self._add(name, geom)))
+            self._geoms.append((i, self._add(name, geom)))
 
     def _add(self, name: str, geom: GeomPose) -> viser.SceneNodeHandle:
         scene = self.server.scene
@@ -81,10 +89,6 @@ class SceneView:
         sx, sy, sz = geom.size
         if geom.kind == "box":
             return scene.add_box(name, color=colour, dimensions=(2 * sx, 2 * sy, 2 * sz), opacity=opacity)
-        if geom.kind == "plane":
-            # MuJoCo planes of size 0 are infinite; draw the part a tabletop scene uses.
-            width, depth = (2 * sx or 1.5), (2 * sy or 1.5)
-            return scene.add_box(name, color=colour, dimensions=(width, depth, 0.001), opacity=opacity)
         if geom.kind == "sphere":
             vertices, faces = geometry.ellipsoid((sx, sx, sx))
         elif geom.kind == "capsule":

@@ -24,7 +24,7 @@ def tiny_prior(directory: Path) -> Path:
     return directory
 
 
-def tiny_manager(root: Path, realtime_hz: float = 10.0) -> RunManager:
+def tiny_manager(root: Path, realtime_hz: float = 10.0, max_episode_steps: int = EPISODE_STEPS) -> RunManager:
     prior = tiny_prior(root / "prior")
     return RunManager(
         ManagerConfig(
@@ -32,7 +32,7 @@ def tiny_manager(root: Path, realtime_hz: float = 10.0) -> RunManager:
             prior_dir=str(prior),
             num_demos=2,
             realtime_hz=realtime_hz,
-            max_episode_steps=EPISODE_STEPS,
+            max_episode_steps=max_episode_steps,
             overrides=OVERRIDES,
         )
     )

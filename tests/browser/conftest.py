@@ -1,0 +1,90 @@
+"""Browser-tier fixtures: the whole console (FastAPI + viser + a tiny live run) on free ports, and headless Chromium."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import uvicorn
+
+from console.server.app import create_app
+from console.server.settings import ServerSettings
+from tests.console.helpers import tiny_manager, wait_for
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+]
+# Set to a folder (e.g. docs) to keep the screenshots the tests take.
+SCREENSHOT_DIR = os.environ.get("GRAFT_SCREENSHOT_DIR")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Console:
+    def __init__(self, root: Path) -> None:
+        self.manager = tiny_manager(root, max_episode_steps=60)
+        self.port, self.viser_port = free_port(), free_port()
+        settings = ServerSettings(port=self.port, viser_port=self.viser_port)
+        self.app = create_app(self.manager, settings)
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.root = root
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def viser_url(self) -> str:
+        return f"http://127.0.0.1:{self.viser_port}"
+
+    def start(self) -> None:
+        self.thread.start()
+        wait_for(lambda: self.server.started, 30)
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(60)
+
+
+@pytest.fixture(scope="package")
+def console(tmp_path_factory):
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium is not installed (apt-get install -y chromium)")
+    c = Console(tmp_path_factory.mktemp("browser"))
+    c.start()
+    yield c
+    c.stop()
+
+
+@pytest.fixture(scope="package")
+def browser(console):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def screenshot(page, name: str, wait_s: float = 0.0) -> None:
+    if wait_s:
+        time.sleep(wait_s)
+    if SCREENSHOT_DIR:
+        page.screenshot(path=str(Path(SCREENSHOT_DIR) / f"console_{name}.png"))

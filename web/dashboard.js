@@ -1,0 +1,109 @@
+// Run dashboard: start/stop runs, live status over /ws, camera frames over /ws/cameras, take over and drive by keys.
+"use strict";
+const $ = (id) => document.getElementById(id);
+const runMsg = $("run-msg"), driveMsg = $("drive-msg");
+const KEYS = {w: [1, 0, 0], s: [-1, 0, 0], a: [0, 1, 0], d: [0, -1, 0], r: [0, 0, 1], f: [0, 0, -1]};
+const STEP = 0.6;  // normalised action per key press: 6 mm at the sim's 10 mm per step
+let gripper = 1.0, status = {};
+
+async function call(path, body, msgEl) {
+  try {
+    const out = await GRAFT.api(path, {method: "POST", body: body});
+    GRAFT.show(msgEl, "ok");
+    return out;
+  } catch (err) {
+    GRAFT.show(msgEl, err.message, true);
+    return null;
+  }
+}
+
+async function init() {
+  const options = await GRAFT.api("/api/options");
+  for (const t of options.tasks) $("task").add(new Option(t, t, t === options.defaults.task, t === options.defaults.task));
+  for (const m of options.methods) $("method").add(new Option(m, m, m === options.defaults.method, m === options.defaults.method));
+  $("viser-link").href = options.viser_url;
+  refreshRuns();
+  setInterval(refreshRuns, 5000);
+  statusSocket();
+  cameraSocket();
+}
+
+async function refreshRuns() {
+  const runs = await GRAFT.api("/api/runs");
+  $("runs").innerHTML = "";
+  for (const r of runs) {
+    const tr = document.createElement("tr");
+    tr.innerHTML = `<td>${r.name}</td><td>${r.task}</td><td>${r.method}</td><td>${r.episodes}</td><td>${r.state}</td>` +
+      `<td><a href="episodes.html?run=${encodeURIComponent(r.name)}">episodes</a> · ` +
+      `<a href="annotate.html?run=${encodeURIComponent(r.name)}">masks</a></td>`;
+    $("runs").appendChild(tr);
+  }
+}
+
+function statusSocket() {
+  const ws = GRAFT.socket("/ws");
+  ws.onmessage = (ev) => { const m = JSON.parse(ev.data); if (m.type === "status") renderStatus(m.status); };
+  ws.onclose = () => setTimeout(statusSocket, 1000);
+}
+
+function fmt(x, d) { return typeof x === "number" ? x.toFixed(d === undefined ? 2 : d) : (x === null || x === undefined ? "–" : String(x)); }
+
+function renderStatus(s) {
+  status = s;
+  const r = s.rolling || {}, l = s.learner || {}, c = s.control || {};
+  const rows = [
+    ["run", s.run], ["state", s.state + (s.error ? " (" + s.error + ")" : "")],
+    ["driver", s.driver === null ? "policy" : (s.driver === GRAFT.owner ? "you" : s.driver)],
+    ["episode · step", fmt(s.episode, 0) + " · " + fmt(s.episode_step, 0)], ["env steps", fmt(s.env_steps, 0)],
+    ["rolling success", fmt(r.rolling_success)], ["intervention rate", fmt(r.intervention_rate)],
+    ["episode length", fmt(r.episode_length, 1)], ["policy version", fmt(s.policy_version, 0)],
+    ["learner steps/s", fmt(l.steps_per_s)], ["cache hit rate", fmt(l["cache/hit_rate"])],
+    ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
+  ];
+  $("status").innerHTML = rows.map(([k, v]) => `<div>${k}</div><div id="st-${k.split(" ")[0]}">${v}</div>`).join("");
+  const mine = s.driver === GRAFT.owner;
+  $("take").disabled = s.driver !== null && s.driver !== undefined;
+  $("back").disabled = $("open").disabled = $("close").disabled = !mine;
+}
+
+function cameraSocket() {
+  const ws = GRAFT.socket("/ws/cameras");
+  ws.onmessage = (ev) => {
+    const m = JSON.parse(ev.data);
+    if (m.type !== "frame") return;
+    for (const [view, b64] of Object.entries(m.views)) {
+      const img = $("cam-" + view);
+      if (img) img.src = "data:image/jpeg;base64," + b64;
+    }
+    $("cam-kind").textContent = m.attention_kind ? "attention: " + m.attention_kind : "no chunk yet";
+  };
+  ws.onclose = () => setTimeout(cameraSocket, 1000);
+}
+
+$("start").onclick = () => call("/api/runs", {
+  task: $("task").value, method: $("method").value, budget_minutes: parseFloat($("budget").value),
+  simulated_human: $("simhuman").checked, name: $("name").value || null,
+}, runMsg);
+$("pause").onclick = () => call("/api/run/pause", undefined, runMsg);
+$("resume").onclick = () => call("/api/run/resume", undefined, runMsg);
+$("stop").onclick = () => call("/api/run/stop", undefined, runMsg);
+$("take").onclick = () => call("/api/control/take-over", undefined, driveMsg);
+$("back").onclick = () => call("/api/control/hand-back", undefined, driveMsg);
+$("open").onclick = () => { gripper = 1.0; call("/api/control/gripper", {value: 1.0}, driveMsg); };
+$("close").onclick = () => { gripper = -1.0; call("/api/control/gripper", {value: -1.0}, driveMsg); };
+$("succ").onclick = () => call("/api/control/mark", {success: true}, driveMsg);
+$("fail").onclick = () => call("/api/control/mark", {success: false}, driveMsg);
+$("reset").onclick = () => call("/api/control/reset", undefined, driveMsg);
+
+document.addEventListener("keydown", (ev) => {
+  if (ev.target.tagName === "INPUT" || ev.target.tagName === "SELECT") return;
+  const key = ev.key.toLowerCase();
+  if (key === "o") { $("open").click(); return; }
+  if (key === "c") { $("close").click(); return; }
+  const dir = KEYS[key];
+  if (!dir) return;
+  const action = [dir[0] * STEP, dir[1] * STEP, dir[2] * STEP, 0, 0, 0, gripper];
+  call("/api/control/action", {action: action}, driveMsg);
+});
+
+init().catch((err) => GRAFT.show(runMsg, err.message, true));
