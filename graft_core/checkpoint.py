@@ -107,6 +107,7 @@ def save_checkpoint(
     weights_tmp = directory / (WEIGHTS_FILE + ".tmp")
     config_tmp = directory / (CONFIG_FILE + ".tmp")
     save_file(tensors, str(weights_tmp), metadata={"format": FORMAT_NAME, "kind": kind})
+    weights_tmp.chmod(0o644)  # safetensors creates files owner-only; checkpoints are shared artefacts
     config_tmp.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     weights_tmp.replace(directory / WEIGHTS_FILE)
     config_tmp.replace(directory / CONFIG_FILE)

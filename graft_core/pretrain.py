@@ -63,7 +63,7 @@ TRAIN_STATE_FILE = "train_state.pt"
 class PretrainConfig:
     """Behaviour-cloning pretraining of the prior."""
 
-    steps: int = 6000  # optimizer steps; see docs/pretraining.md for the time this takes
+    steps: int = 3000  # about 1.5 s each on two CPU cores at batch 32: 75-90 min (docs/pretraining.md)
     batch_size: int = 32
     lr: float = 3e-4  # peak AdamW learning rate
     warmup_steps: int = 200  # linear warm-up, then cosine decay to min_lr_ratio * lr
@@ -75,9 +75,9 @@ class PretrainConfig:
     lambda_bc: float = 1.0  # MSE of the one-step consistency sample to the demonstrated chunk
     anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
     shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
-    checkpoint_every: int = 500  # steps between resumable checkpoints
+    checkpoint_every: int = 250  # steps between resumable checkpoints (a few minutes of work)
     keep_checkpoints: int = 2  # older checkpoints are deleted
-    # bf16 autocast for the prefix, most of the compute (about 2x faster on CPUs with bf16 matrix units);
+    # bf16 autocast for the prefix, most of the compute (15-20 % faster on a CPU with bf16 matrix units);
     # anchors and heads run in float32: consistency training compares nearby outputs bf16 would blur.
     bf16_prefix: bool = True
     seed: int = 0
