@@ -163,6 +163,7 @@ def _save_resumable(
     optimizer: torch.optim.Optimizer,
     generator: torch.Generator,
     step: int,
+    loss: float,
     run_meta: dict,
     keep: int,
 ) -> Path:
@@ -170,7 +171,7 @@ def _save_resumable(
     final = root / f"step_{step:07d}"
     staging = root / f"step_{step:07d}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
-    save_prior(staging, prior, {**run_meta, "step": step})
+    save_prior(staging, prior, {**run_meta, "step": step, "loss": loss})
     train_state = {"step": step, "optimizer": optimizer.state_dict(), "generator": generator.get_state()}
     torch.save(train_state, staging / TRAIN_STATE_FILE)
     shutil.rmtree(final, ignore_errors=True)
@@ -186,7 +187,8 @@ def _resume(
     optimizer: torch.optim.Optimizer,
     generator: torch.Generator,
     run_meta: dict,
-) -> int:
+) -> tuple[int, float | None]:
+    """Restore weights, optimizer and generator; returns the step and the loss it was saved at."""
     state, _, config = read_checkpoint(directory)
     saved = config.get("meta", {})
     for key in ("pretrain", "model", "data"):
@@ -204,7 +206,7 @@ def _resume(
         generator.set_state(train_state["generator"])
     except (OSError, RuntimeError, KeyError, ValueError) as err:
         raise CheckpointError(path, f"unreadable training state ({err})") from err
-    return int(train_state["step"])
+    return int(train_state["step"]), saved.get("loss")
 
 
 def data_summary(records: Sequence[EpisodeRecord], dataset: DemoDataset) -> dict:
@@ -246,10 +248,10 @@ def pretrain(
     optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)  # batches, augmentation, noise, anchor dropout
 
-    step = 0
+    step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)
     if existing:
-        step = _resume(existing[-1], prior, optimizer, generator, run_meta)
+        step, last_loss = _resume(existing[-1], prior, optimizer, generator, run_meta)
     resumed_from = step
 
     losses: list[float] = []
@@ -270,13 +272,14 @@ def pretrain(
         optimizer.step()
         step += 1
         losses.append(info["loss"])
+        last_loss = info["loss"]
         if progress is not None:
             progress(step, info)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            _save_resumable(out_dir, prior, optimizer, generator, step, run_meta, cfg.keep_checkpoints)
+            _save_resumable(out_dir, prior, optimizer, generator, step, last_loss, run_meta, cfg.keep_checkpoints)
 
     prior.eval()
     seconds = time.perf_counter() - started
-    final_meta = {**run_meta, "steps": step, "final_loss": losses[-1] if losses else None}
+    final_meta = {**run_meta, "steps": step, "final_loss": last_loss}
     prior_dir = save_prior(out_dir / PRIOR_DIR, prior, final_meta)
     return PretrainResult(prior, prior_dir, step, resumed_from, losses, seconds)

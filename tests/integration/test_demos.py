@@ -44,3 +44,26 @@ def test_recording_resumes_after_the_last_seed(tmp_path):
     records, _ = load_episodes(tmp_path)
     assert all(r.proposals == {} for r in records)
     assert not np.array_equal(records[0].actions[:5], records[1].actions[:5])  # different layouts and noise
+
+
+def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
+    from graft_core.checkpoint import WEIGHTS_FILE, policy_from_prior, read_config
+
+    argv = ["pretrain", "--out", str(tmp_path / "run"), "--tasks", TASK, "--demos-per-task", "1", "--steps", "2"]
+    argv += ["--checkpoint-every", "1", "--export", str(tmp_path / "exported"), "--export-dtype", "bfloat16"]
+    assert main(argv) == 0
+    assert main(argv) == 0  # a finished run resumes at its last step and only re-exports
+    out = capsys.readouterr().out
+    assert "exported:" in out
+
+    config = read_config(tmp_path / "exported")
+    assert config["kind"] == "prior" and config["weights_dtype"] == "bfloat16"
+    assert (
+        config["meta"]["steps"] == 2
+        and config["meta"]["final_loss"] > 0
+        and "--randomize-range 0.01" in config["meta"]["command"]
+    )
+    assert config["meta"]["data"]["episodes_per_task"] == {TASK: 1}
+    assert (tmp_path / "exported" / WEIGHTS_FILE).stat().st_size < 25e6
+    policy = policy_from_prior(tmp_path / "exported", "graft")
+    assert policy.anchors is not None and policy.cfg.prefix.image_size == 128
