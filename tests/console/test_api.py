@@ -285,3 +285,13 @@ def test_control_without_a_live_run(tmp_path):
         assert response.status_code == 409 and "no live run" in detail(response)
         assert client.post("/api/run/pause").status_code == 409
         assert client.post("/api/run/stop").status_code == 409
+
+
+def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live):
+    client, _ = live
+    name = client.get("/api/runs/live/episodes").json()["episodes"][0]["name"]
+    response = client.get(f"/api/runs/live/episodes/{name}/rrd")
+    assert response.status_code == 200 and len(response.content) > 1000
+    response = client.get(f"/api/runs/live/episodes/{name}/rerun", follow_redirects=False)
+    assert response.status_code == 307 and response.headers["location"].startswith("/rerun/index.html?url=")
+    assert client.get("/rerun/secrets.txt").status_code == 404
