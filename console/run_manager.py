@@ -23,7 +23,6 @@ import numpy as np
 
 import sim
 from console.run_factory import Run, RunSpec, build_run
-from console.server.demos import record_expert_demos, recorder_installed
 from console.server.live_env import LiveEnv, LiveFrame, Verdict
 from console.server.teleop import Teleop
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
@@ -186,10 +185,6 @@ class RunManager:
             realtime_hz=cfg.realtime_hz,
             overrides=cfg.overrides,
         )
-        if cfg.demos_dir is None and not recorder_installed():
-            record_expert_demos(
-                request.task, cfg.num_demos, run_dir / "demos", 10_000 + request.seed, cfg.prior_dir, None
-            )
         run = build_run(spec, run_dir)
         if cfg.max_episode_steps is not None:
             run.env.max_steps = cfg.max_episode_steps
