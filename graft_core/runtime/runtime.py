@@ -135,7 +135,9 @@ class AdaptationRuntime:
             if self._reset_request.is_set():
                 truncated = True
             if period is not None:
-                next_tick += period
+                # After a stall (a pause, a slow step) the schedule restarts from now instead of
+                # running the missed steps back to back.
+                next_tick = max(next_tick + period, time.monotonic())
                 time.sleep(max(0.0, next_tick - time.monotonic()))
         success = bool(info.get("success", False))
         failure = None if success else info.get("failure_mode") or ("reset" if self._reset_request.is_set() else None)
