@@ -2,9 +2,11 @@
 
 Replay holds 946 online windows and 10 demonstrations' worth of demo windows (synthetic frames of the
 real shapes: learner cost does not depend on pixel content). Each configuration starts from the same
-seeded policy and runs `steps` learner iterations; "steady" figures are over the second half of the
-steps, after the cache has warmed. A "resident" row holds every frame's prefix output in fp32 memory
-ahead of time: the ceiling any cache can reach.
+seeded policy, warms up, then times `steps` learner iterations ("steady"). Warm-up is 3 iterations for
+every configuration, and for cache on it continues until the cache holds 99% of the replay frames (the
+cache fills lazily, from the learner's own misses). "Total learner (s)" covers warm-up and steady steps.
+A "resident" row holds every frame's prefix output in fp32 memory ahead of time (computed before the
+clock starts): the ceiling any cache can reach.
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ PAPER_STEADY_STEPS_PER_S = {
 PAPER_SPEEDUPS = {"fm_cache": 3.17, "cp_cache": 9.94, "cp_vs_fm_cached": 3.49}
 ONLINE_WINDOWS = 946  # replay chunks in the paper's measurement
 DEMOS = 10
+WARMUP_STEPS = 3  # first-touch and allocator effects, for every configuration
+WARM_COVERAGE = 0.99  # cache on: warm once this share of the replay frames is cached
+MAX_WARMUP_STEPS = 400
 
 
 @dataclass
@@ -40,6 +45,7 @@ class BenchRow:
     method: str
     steps_k: int  # expert passes per sampled chunk (K)
     cache: str  # "off", "on" or "resident"
+    warmup_steps: int
     total_s: float
     steady_steps_per_s: float
     steady_s_per_step: float
@@ -77,24 +83,33 @@ def run_config(method: str, cache: str, steps: int, batch_size: int, seed: int =
         keys = list(buffers.frames.keys())
         source = ResidentPrefix(FreshPrefix(policy, buffers.frames), keys)
     learner = Learner(policy, buffers, cfg, prefix_source=source)
-    times, hits = [], []
+    kv_cache = getattr(learner.prefix_source, "cache", None)
+    num_frames = len(buffers.frames)
     start = time.perf_counter()
-    for _ in range(steps):
-        stats = learner.step()
-        times.append(stats.seconds)
-        hits.append(stats.metrics.get("cache/hit_rate"))
+    warmup = 0
+    while warmup < WARMUP_STEPS or (
+        kv_cache is not None and len(kv_cache) < WARM_COVERAGE * num_frames and warmup < MAX_WARMUP_STEPS
+    ):
+        learner.step()
+        warmup += 1
+    hits_before = kv_cache.stats()["hits"] if kv_cache is not None else 0
+    lookups_before = hits_before + (kv_cache.stats()["misses"] if kv_cache is not None else 0)
+    times = [learner.step().seconds for _ in range(steps)]
     total = time.perf_counter() - start
-    steady = times[len(times) // 2 :]
-    mean_step = statistics.fmean(steady)
-    steady_hits = [h for h in hits[len(hits) // 2 :] if h is not None]
+    mean_step = statistics.fmean(times)
+    hit_rate = None
+    if kv_cache is not None:
+        after = kv_cache.stats()
+        hit_rate = (after["hits"] - hits_before) / max(after["hits"] + after["misses"] - lookups_before, 1)
     return BenchRow(
         method=method,
         steps_k=policy.head.num_steps,
         cache=cache,
+        warmup_steps=warmup,
         total_s=total,
         steady_steps_per_s=1.0 / mean_step,
         steady_s_per_step=mean_step,
-        steady_hit_rate=steady_hits[-1] if steady_hits else None,
+        steady_hit_rate=hit_rate,
     )
 
 
@@ -140,16 +155,16 @@ def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, se
 def format_learner_table(result: dict) -> str:
     lines = [
         f"Learner throughput: batch {result['batch_size']}, {result['steps']} steps, {result['threads']} threads, "
-        f"{result['online_windows']} online windows + {DEMOS} demonstrations",
-        f"{'Policy formulation':<20}{'Prefix KV cache':<17}{'Total learner (s)':>18}{'Steady (steps/s)':>18}"
-        f"{'Steady (s/step)':>17}{'hit rate':>10}{'paper steps/s':>15}",
+        f"{result['online_windows']} online windows + {DEMOS} demonstrations; total = warm-up + steady steps",
+        f"{'Policy formulation':<20}{'Prefix KV cache':<17}{'warm-up':>8}{'Total learner (s)':>18}"
+        f"{'Steady (steps/s)':>18}{'Steady (s/step)':>17}{'hit rate':>10}{'paper steps/s':>15}",
     ]
     for r in result["rows"]:
         label = f"{r['method'].upper()} (K={r['steps_k']})"
         paper = PAPER_STEADY_STEPS_PER_S.get((r["method"], r["cache"]))
         hit = "" if r["steady_hit_rate"] is None else f"{r['steady_hit_rate']:.2f}"
         lines.append(
-            f"{label:<20}{r['cache']:<17}{r['total_s']:>18.3f}{r['steady_steps_per_s']:>18.3f}"
+            f"{label:<20}{r['cache']:<17}{r['warmup_steps']:>8}{r['total_s']:>18.3f}{r['steady_steps_per_s']:>18.3f}"
             f"{r['steady_s_per_step']:>17.4f}{hit:>10}{'' if paper is None else f'{paper:.3f}':>15}"
         )
     s, p = result["speedups"], result["paper_speedups"]
