@@ -29,7 +29,7 @@ class CameraRig:
         images = {}
         for view in VIEWS:
             self._rgb.update_scene(data, camera=view)
-            images[view] = self._rgb.render().copy()
+            images[view] = self._rgb.render()  # a fresh array each call: no copy needed
         return images
 
     def geom_ids(self, data: mujoco.MjData) -> dict[str, np.ndarray]:

@@ -35,7 +35,10 @@ def scene_xml(
   <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
     <global offwidth="{width}" offheight="{height}"/>
-    <quality shadowsize="0" offsamples="0"/>
+    <!-- Offscreen rendering is software (llvmpipe) and vertex-bound: coarser built-in meshes (20 slices,
+         8 stacks instead of 28 and 16; box faces as one quad instead of 4 x 4) cut a render by about half
+         and look the same at 128 px. -->
+    <quality shadowsize="0" offsamples="0" numslices="20" numstacks="8" numquads="1"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.55 0.55 0.55" specular="0.05 0.05 0.05"/>
     <map znear="0.01"/>
   </visual>
@@ -49,7 +52,8 @@ def scene_xml(
   <worldbody>
     <light name="top" pos="0.4 0 1.2" dir="0 0 -1" directional="true" castshadow="false"
            diffuse="0.35 0.35 0.35"/>
-    <geom name="floor" type="plane" size="2 2 0.05" pos="0 0 -0.75" rgba="0.5 0.5 0.52 1"/>
+    <!-- The third size is the plane's render grid spacing: 1 m draws 16 quads instead of 6400. -->
+    <geom name="floor" type="plane" size="2 2 1" pos="0 0 -0.75" rgba="0.5 0.5 0.52 1"/>
     <geom name="table" type="box" size="0.45 0.5 0.02" pos="0.4 0 {TABLE_TOP_Z - 0.02}"
           rgba="0.86 0.87 0.88 1" friction="0.6 0.005 0.0001"/>
     <camera name="side" pos="{vec(side_camera_pos)}" xyaxes="{look_at_xyaxes(side_camera_pos, side_camera_target)}"

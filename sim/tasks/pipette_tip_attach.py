@@ -48,6 +48,7 @@ class PipetteTipAttach(LabTask):
         offsets = [(index - (TIP_COUNT - 1) / 2) * TIP_SPACING for index in range(TIP_COUNT)]
         rack = plate_with_holes("tip_rack", offsets, RACK_HOLE_HALF, 0.012, 0.03, RACK_HEIGHT, "0.25 0.3 0.7 1")
         x, y = RACK_NOMINAL
+        # Tips are opaque: translucent geoms cost the renderer a separate sorted pass (about 1 ms per step here).
         tips = []
         for index, dy in enumerate(offsets):
             tips.append(f"""
@@ -61,7 +62,7 @@ class PipetteTipAttach(LabTask):
                     mass="0.0003",
                     contype="4",
                     conaffinity="2",
-                    rgba="0.85 0.9 1.0 0.95",
+                    rgba="0.85 0.9 1.0 1",
                 )
             }
   {
@@ -73,7 +74,7 @@ class PipetteTipAttach(LabTask):
                     mass="0.0002",
                     contype="4",
                     conaffinity="2",
-                    rgba="0.85 0.9 1.0 0.95",
+                    rgba="0.85 0.9 1.0 1",
                 )
             }
 </body>""")
