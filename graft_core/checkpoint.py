@@ -130,10 +130,12 @@ def read_config(directory: str | Path) -> dict:
     return config
 
 
-def read_checkpoint(directory: str | Path) -> tuple[dict[str, Tensor], ModelConfig, dict]:
-    """(state dict as stored, ModelConfig, full config dict) of a checkpoint folder."""
+def read_checkpoint(directory: str | Path, kind: str | None = None) -> tuple[dict[str, Tensor], ModelConfig, dict]:
+    """(state dict as stored, ModelConfig, full config dict) of a checkpoint folder, of `kind` if given."""
     config = read_config(directory)
     config_path = Path(directory) / CONFIG_FILE
+    if kind is not None and config.get("kind") != kind:
+        raise CheckpointError(config_path, f"expected a {kind!r} checkpoint, got {config.get('kind')!r}")
     try:
         model_cfg = model_config_from_dict(config["model"])
     except (KeyError, TypeError, ValueError) as err:
@@ -199,11 +201,7 @@ def save_prior(
 
 def load_prior(directory: str | Path = DEFAULT_PRIOR_DIR) -> PriorModel:
     """The PriorModel of a prior checkpoint, weights in float32."""
-    state, model_cfg, config = read_checkpoint(directory)
-    if config.get("kind") != PRIOR_KIND:
-        raise CheckpointError(
-            Path(directory) / CONFIG_FILE, f"expected a {PRIOR_KIND!r} checkpoint, got {config.get('kind')!r}"
-        )
+    state, model_cfg, _ = read_checkpoint(directory, kind=PRIOR_KIND)
     prior = PriorModel(model_cfg)
     load_state_checked(prior, state, Path(directory) / WEIGHTS_FILE)
     return prior
@@ -236,11 +234,7 @@ def policy_state_from_prior(prior_state: dict[str, Tensor], cfg: ModelConfig) ->
 
 def policy_from_prior(prior_dir: str | Path = DEFAULT_PRIOR_DIR, method: str = "graft") -> GraftPolicy:
     """The method's GraftPolicy initialised from the prior (prefix frozen, as adaptation needs)."""
-    state, prior_cfg, config = read_checkpoint(prior_dir)
-    if config.get("kind") != PRIOR_KIND:
-        raise CheckpointError(
-            Path(prior_dir) / CONFIG_FILE, f"expected a {PRIOR_KIND!r} checkpoint, got {config.get('kind')!r}"
-        )
+    state, prior_cfg, _ = read_checkpoint(prior_dir, kind=PRIOR_KIND)
     cfg = method_model_config(prior_cfg, method)
     policy = GraftPolicy(cfg)
     load_state_checked(policy, policy_state_from_prior(state, cfg), Path(prior_dir) / WEIGHTS_FILE)

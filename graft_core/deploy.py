@@ -9,9 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from graft_core.checkpoint import (
-    CONFIG_FILE,
     WEIGHTS_FILE,
-    CheckpointError,
     load_state_checked,
     read_checkpoint,
     save_checkpoint,
@@ -28,11 +26,7 @@ def export_policy(policy: GraftPolicy, out_dir: str | Path, meta: dict | None = 
 
 def load_policy(directory: str | Path) -> GraftPolicy:
     """A deployed policy folder back into a GraftPolicy (eval mode)."""
-    state, cfg, config = read_checkpoint(directory)
-    if config.get("kind") != POLICY_KIND:
-        raise CheckpointError(
-            Path(directory) / CONFIG_FILE, f"expected a {POLICY_KIND!r} checkpoint, got {config.get('kind')!r}"
-        )
+    state, cfg, _ = read_checkpoint(directory, kind=POLICY_KIND)
     policy = GraftPolicy(cfg)
     load_state_checked(policy, state, Path(directory) / WEIGHTS_FILE)
     return policy.eval()

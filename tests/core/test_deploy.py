@@ -1,0 +1,29 @@
+"""The deployable policy: exported weights load back exactly, and nothing of training travels with them."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from graft_core.checkpoint import CheckpointError, PriorModel, prior_config, save_prior
+from graft_core.deploy import export_policy, load_policy
+from graft_core.model.policy import GraftPolicy
+from tests.tiny_config import tiny_run_config
+
+
+def test_export_round_trip_keeps_every_weight(tmp_path):
+    torch.manual_seed(0)
+    policy = GraftPolicy(tiny_run_config("graft").model)
+    export_policy(policy, tmp_path / "policy", {"run": "test"})
+    loaded = load_policy(tmp_path / "policy")
+    for name, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], value), name
+    names = set(loaded.state_dict())
+    assert any(n.startswith("anchors.") for n in names) and any(n.startswith("prefix.") for n in names)
+    assert not any("critic" in n for n in names)
+
+
+def test_a_prior_is_not_a_deployable_policy(tmp_path):
+    save_prior(tmp_path / "prior", PriorModel(prior_config(tiny_run_config("graft").model)))
+    with pytest.raises(CheckpointError, match="config.json: expected a 'policy' checkpoint"):
+        load_policy(tmp_path / "prior")
