@@ -137,9 +137,7 @@ class PrefixKVCache:
             if not miss_pos:  # the hot path: everything resident
                 assert self._slabs is not None
                 index = torch.tensor(hit_slot, dtype=torch.long, device=self._device)
-                return {
-                    name: _cast(slab.index_select(0, index), out_dtype) for name, slab in self._slabs.items()
-                }
+                return {name: _cast(slab.index_select(0, index), out_dtype) for name, slab in self._slabs.items()}
 
             computed = self._store_form(compute(list(miss_pos)), len(miss_pos))
             out = self._assemble(len(keys), hit_pos, hit_slot, row_pos, row_of_pos, computed)
@@ -159,16 +157,12 @@ class PrefixKVCache:
             self._allocate(tensors)
         assert self._slabs is not None
         if tensors.keys() != self._slabs.keys():
-            raise ValueError(
-                f"compute returned fields {sorted(tensors)}; the cache holds {sorted(self._slabs)}"
-            )
+            raise ValueError(f"compute returned fields {sorted(tensors)}; the cache holds {sorted(self._slabs)}")
         out = {}
         for name, x in tensors.items():
             slab = self._slabs[name]
             if x.shape[0] != n or x.shape[1:] != slab.shape[1:]:
-                raise ValueError(
-                    f"field {name!r}: expected ({n}, {tuple(slab.shape[1:])}), got {tuple(x.shape)}"
-                )
+                raise ValueError(f"field {name!r}: expected ({n}, {tuple(slab.shape[1:])}), got {tuple(x.shape)}")
             out[name] = x.detach().to(device=slab.device, dtype=slab.dtype)
         return out
 

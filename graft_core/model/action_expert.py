@@ -30,9 +30,7 @@ class ExpertLayer(nn.Module):
     def __init__(self, cfg: ExpertConfig, num_kv_heads: int, head_dim: int) -> None:
         super().__init__()
         if cfg.num_heads % num_kv_heads:
-            raise ValueError(
-                f"expert heads ({cfg.num_heads}) must be a multiple of prefix kv heads ({num_kv_heads})"
-            )
+            raise ValueError(f"expert heads ({cfg.num_heads}) must be a multiple of prefix kv heads ({num_kv_heads})")
         self.num_heads, self.num_kv_heads = cfg.num_heads, num_kv_heads
         self.norm_attn = RMSNorm(cfg.width)
         self.q = nn.Linear(cfg.width, cfg.num_heads * head_dim, bias=False)
@@ -63,9 +61,7 @@ class ActionExpert(nn.Module):
         self.cfg = cfg
         self.state_in = nn.Linear(cfg.state_dim, cfg.width)
         self.action_in = nn.Linear(cfg.action_dim, cfg.width)
-        self.time_in = nn.Sequential(
-            nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width)
-        )
+        self.time_in = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
         self.action_pos = nn.Parameter(torch.randn(cfg.horizon, cfg.width) * 0.02)
         self.layers = nn.ModuleList(
             ExpertLayer(cfg, prefix.num_kv_heads, prefix.head_dim) for _ in range(prefix.num_layers)
@@ -100,9 +96,7 @@ class ActionExpert(nn.Module):
         probs = None
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x, probs = layer(
-                x, prefix.keys[i], prefix.values[i], key_mask, want_probs=return_attention and i == last
-            )
+            x, probs = layer(x, prefix.keys[i], prefix.values[i], key_mask, want_probs=return_attention and i == last)
         out = self.action_out(self.final_norm(x[:, -cfg.horizon :]))  # (B, H, A)
         if probs is None:
             return out, None

@@ -35,9 +35,7 @@ def centered_tanh(x: Tensor, scale: float) -> Tensor:
 class ViewAnchors(nn.Module):
     """N_v templates per view; context and cross-attention projections shared across views."""
 
-    def __init__(
-        self, cfg: AnchorConfig, views: tuple[str, ...], prefix_width: int, expert_width: int
-    ) -> None:
+    def __init__(self, cfg: AnchorConfig, views: tuple[str, ...], prefix_width: int, expert_width: int) -> None:
         super().__init__()
         self.cfg, self.views = cfg, views
         d, n = prefix_width, cfg.num_anchors
@@ -53,9 +51,7 @@ class ViewAnchors(nn.Module):
             nn.Linear(2 * d, cfg.hidden), nn.SiLU(), nn.Linear(cfg.hidden, 1)
         )  # W_2 swish(W_1 .)
         self.to_suffix = nn.Linear(d, expert_width)
-        self.token_embed = nn.Parameter(
-            torch.zeros(len(views), n, expert_width)
-        )  # which view/slot a token is
+        self.token_embed = nn.Parameter(torch.zeros(len(views), n, expert_width))  # which view/slot a token is
 
     def forward(self, view_tokens: dict[str, Tensor], context: Tensor) -> AnchorOutput:
         cfg = self.cfg

@@ -16,9 +16,7 @@ from graft_core.config import CriticConfig
 class TwinCritic(nn.Module):
     """C independent MLPs on [pooled context c, state, flattened chunk]; the frozen prefix gives c."""
 
-    def __init__(
-        self, cfg: CriticConfig, context_dim: int, state_dim: int, horizon: int, action_dim: int
-    ) -> None:
+    def __init__(self, cfg: CriticConfig, context_dim: int, state_dim: int, horizon: int, action_dim: int) -> None:
         super().__init__()
         in_dim = context_dim + state_dim + horizon * action_dim
         self.nets = nn.ModuleList(

@@ -112,9 +112,7 @@ class ConsistencyHead(ActionHead):
         c_skip = sd**2 / ((s - smin) ** 2 + sd**2)
         c_out = sd * (s - smin) / torch.sqrt(sd**2 + s**2)
         c_in = 1.0 / torch.sqrt(s**2 + sd**2)
-        out, attn = self.expert(
-            prefix, state, anchor_tokens, c_in * x, 0.25 * torch.log(sigma), return_attention
-        )
+        out, attn = self.expert(prefix, state, anchor_tokens, c_in * x, 0.25 * torch.log(sigma), return_attention)
         return c_skip * x + c_out * out, attn
 
     def sample(self, prefix, state, anchor_tokens, generator=None, return_attention=False) -> HeadSample:
@@ -129,13 +127,9 @@ class ConsistencyHead(ActionHead):
         pair = torch.multinomial(self.pair_probs, b, replacement=True, generator=generator)  # (B,)
         sigma_cur, sigma_next = self.sigmas[pair], self.sigmas[pair + 1]
         z = _noise(actions.shape, actions, generator)
-        student, _ = self.denoise(
-            prefix, state, anchor_tokens, actions + sigma_next[:, None, None] * z, sigma_next
-        )
+        student, _ = self.denoise(prefix, state, anchor_tokens, actions + sigma_next[:, None, None] * z, sigma_next)
         with torch.no_grad():
-            target, _ = self.denoise(
-                prefix, state, anchor_tokens, actions + sigma_cur[:, None, None] * z, sigma_cur
-            )
+            target, _ = self.denoise(prefix, state, anchor_tokens, actions + sigma_cur[:, None, None] * z, sigma_cur)
         return losses.consistency_training_loss(student, target, sigma_next, sigma_cur, self.huber_c)
 
 

@@ -60,9 +60,7 @@ def attention_probs(q: Tensor, k: Tensor, key_mask: Tensor | None) -> Tensor:
     return logits.softmax(-1)
 
 
-def sinusoidal_embedding(
-    values: Tensor, width: int, min_period: float = 4e-3, max_period: float = 4.0
-) -> Tensor:
+def sinusoidal_embedding(values: Tensor, width: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:
     """(B,) scalars of order one (flow time, or the consistency head's c_noise) -> (B, width) features.
 
     Periods spread geometrically between min_period and max_period, as pi0 embeds flow time.

@@ -73,9 +73,7 @@ class GraftPolicy(nn.Module):
         if anchors is None:
             anchors = self.condition(prefix)
         tokens = None if anchors is None else anchors.tokens
-        sample = self.head.sample(
-            prefix, state, tokens, generator=generator, return_attention=return_attention
-        )
+        sample = self.head.sample(prefix, state, tokens, generator=generator, return_attention=return_attention)
         return PolicyOutput(sample.actions, sample.raw, anchors, sample.action_attention)
 
     @torch.no_grad()

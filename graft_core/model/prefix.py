@@ -103,9 +103,7 @@ class TinyVLMPrefix(PrefixEncoder):
         image_tokens = [self.embed_images(obs.images[v], i) for i, v in enumerate(self.views)]
         text_tokens = self.text_embed(obs.text_tokens) + self.text_pos[: obs.text_tokens.shape[1]]
         x = torch.cat([*image_tokens, text_tokens], dim=1)  # (B, T, d)
-        image_mask = torch.ones(
-            x.shape[0], x.shape[1] - text_tokens.shape[1], dtype=torch.bool, device=x.device
-        )
+        image_mask = torch.ones(x.shape[0], x.shape[1] - text_tokens.shape[1], dtype=torch.bool, device=x.device)
         pad_mask = torch.cat([image_mask, obs.text_mask], dim=1)  # (B, T)
         keys, values = [], []
         for layer in self.layers:

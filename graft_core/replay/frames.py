@@ -118,7 +118,5 @@ def _copy_masks(m: ProposalMasks) -> ProposalMasks:
     masks = np.array(m.masks, dtype=np.float32)
     valid = np.array(m.valid, dtype=bool)
     if masks.ndim != 3 or valid.shape != masks.shape[:2]:
-        raise ValueError(
-            f"proposal masks must be (V, K, P) with valid (V, K); got {masks.shape}, {valid.shape}"
-        )
+        raise ValueError(f"proposal masks must be (V, K, P) with valid (V, K); got {masks.shape}, {valid.shape}")
     return ProposalMasks(masks=masks, valid=valid)

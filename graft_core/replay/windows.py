@@ -37,13 +37,10 @@ def frame_key(episode_id: str, step: int) -> tuple[str, int]:
 def _check_episode(episode: EpisodeRecord) -> None:
     t = episode.length
     if episode.actions.ndim != 2:
-        raise ValueError(
-            f"episode {episode.episode_id!r}: actions must be (T, A), got {episode.actions.shape}"
-        )
+        raise ValueError(f"episode {episode.episode_id!r}: actions must be (T, A), got {episode.actions.shape}")
     if len(episode.observations) != t + 1:
         raise ValueError(
-            f"episode {episode.episode_id!r}: {t} steps need {t + 1} observations, "
-            f"got {len(episode.observations)}"
+            f"episode {episode.episode_id!r}: {t} steps need {t + 1} observations, got {len(episode.observations)}"
         )
     for name in ("rewards", "interventions"):
         shape = np.shape(getattr(episode, name))

@@ -89,8 +89,7 @@ def test_soft_min_limits():
     assert soft_min(costs, tau=1e-3).item() == pytest.approx(0.1, abs=1e-6)
     assert soft_min(costs, tau=1e4).item() == pytest.approx(costs.mean().item(), abs=1e-4)
     assert soft_min(costs, tau=0.1).item() == pytest.approx(
-        sum(c * math.exp(-c / 0.1) for c in (0.3, 0.1, 0.7))
-        / sum(math.exp(-c / 0.1) for c in (0.3, 0.1, 0.7)),
+        sum(c * math.exp(-c / 0.1) for c in (0.3, 0.1, 0.7)) / sum(math.exp(-c / 0.1) for c in (0.3, 0.1, 0.7)),
         abs=1e-6,
     )
 
@@ -287,9 +286,7 @@ def test_grounding_loss_union_swaps_only_the_matching_term():
 
 def test_grounding_loss_without_any_valid_proposal_is_a_differentiable_zero():
     attn_by_view, masks, valid, logits = grounding_batch()
-    loss, info = grounding_loss(
-        attn_by_view, masks, torch.zeros_like(valid), GroundingConfig(), ("side", "wrist")
-    )
+    loss, info = grounding_loss(attn_by_view, masks, torch.zeros_like(valid), GroundingConfig(), ("side", "wrist"))
     assert loss.item() == 0.0 and info["ground/total"] == 0.0
     assert loss.requires_grad
     loss.backward()
@@ -380,9 +377,7 @@ def test_pseudo_huber_and_consistency_loss():
 
     student = x.clone().requires_grad_(True)
     target = y.clone().requires_grad_(True)
-    loss, info = consistency_training_loss(
-        student, target, torch.tensor([1.5, 3.0]), torch.tensor([1.0, 2.0]), c=4.0
-    )
+    loss, info = consistency_training_loss(student, target, torch.tensor([1.5, 3.0]), torch.tensor([1.0, 2.0]), c=4.0)
     assert loss.item() == pytest.approx((1.0 / 0.5 * 1.0 + 1.0 / 1.0 * 0.0) / 2)
     loss.backward()
     assert target.grad is None and student.grad.abs().sum().item() > 0

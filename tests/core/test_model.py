@@ -58,9 +58,7 @@ def test_anchor_attention_is_a_distribution_and_weights_follow_eq_reweighting():
     policy = GraftPolicy(cfg.model)
     anchors = policy.condition(policy.encode(_obs(cfg)))
     for view in cfg.model.prefix.views:
-        torch.testing.assert_close(
-            anchors.attention[view].sum(-1), torch.ones(3, cfg.model.anchors.num_anchors)
-        )
+        torch.testing.assert_close(anchors.attention[view].sum(-1), torch.ones(3, cfg.model.anchors.num_anchors))
         torch.testing.assert_close(anchors.weights[view].sum(-1), torch.ones(3))
     n_tokens = len(cfg.model.prefix.views) * cfg.model.anchors.num_anchors
     assert anchors.tokens.shape == (3, n_tokens, cfg.model.expert.width)

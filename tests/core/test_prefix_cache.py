@@ -133,6 +133,4 @@ def test_compute_with_wrong_shape_is_rejected():
     cache, prefix = PrefixKVCache(1 << 20, torch.bfloat16), Prefix()
     prefix.get(cache, [0])
     with pytest.raises(ValueError, match="context"):
-        cache.get_or_compute(
-            [("ep", 1)], lambda pos: {**frame_tensors([1]), "context": torch.zeros(1, D + 1)}
-        )
+        cache.get_or_compute([("ep", 1)], lambda pos: {**frame_tensors([1]), "context": torch.zeros(1, D + 1)})
