@@ -17,12 +17,10 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 from console.evaluation import evaluate
 from console.run_factory import RunSpec
-from console.training import LEARNER_CHECKPOINT, Budget, open_run, train
-from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
+from console.training import Budget, open_run, train, trained_policy
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
 METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
@@ -90,9 +88,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     train(run, budget, progress=progress)
     rows = read_metrics(run_dir / "metrics.jsonl")
     final = rows[-ROLLING_EPISODES:]
-    policy = policy_from_prior(cfg.prior_dir, method)
-    state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False)
-    policy.load_trainable_state_dict(state["policy"])
+    policy, _, iteration = trained_policy(run_dir)
     result = evaluate(policy.eval(), task, cfg.eval_episodes)
     cell = {
         "task": task,
@@ -100,7 +96,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "seed": seed,
         "episodes": len(rows),
         "env_steps": rows[-1]["env_steps"] if rows else 0,
-        "learner_updates": int(state["iteration"]),
+        "learner_updates": iteration,
         "final10_successes": sum(r["autonomous_success"] for r in final),
         "final10_episodes": len(final),
         "final10_interventions": sum(r["intervened"] for r in final),

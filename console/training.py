@@ -18,6 +18,8 @@ import torch
 from tqdm import tqdm
 
 from console.run_factory import Run, RunSpec, build_run
+from graft_core.checkpoint import policy_from_prior
+from graft_core.model.policy import GraftPolicy
 
 LEARNER_CHECKPOINT = "checkpoints/learner.pt"
 BUDGET_FILE = "budget.json"
@@ -54,6 +56,16 @@ def load_learner(run: Run) -> bool:
     run.runtime.learner.load_state_dict(state)
     run.runtime.learner.publish()  # the actor starts from the resumed weights
     return True
+
+
+def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:
+    """The run's policy as its learner checkpoint left it: (policy, spec, learner iteration)."""
+    run_dir = Path(run_dir)
+    spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
+    policy = policy_from_prior(spec.prior_dir, spec.method)
+    state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False)
+    policy.load_trainable_state_dict(state["policy"])
+    return policy, spec, int(state["iteration"])
 
 
 def open_run(run_dir: Path, spec: RunSpec | None = None, budget: Budget | None = None) -> tuple[Run, Budget]:

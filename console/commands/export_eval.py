@@ -25,20 +25,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    import torch
-
-    from console.run_factory import RunSpec
-    from console.training import LEARNER_CHECKPOINT
-    from graft_core.checkpoint import policy_from_prior
+    from console.training import trained_policy
     from graft_core.deploy import export_policy
 
-    spec = RunSpec(**json.loads((args.run / "run.json").read_text()))
-    policy = policy_from_prior(spec.prior_dir, spec.method)
-    state = torch.load(args.run / LEARNER_CHECKPOINT, weights_only=False)
-    policy.load_trainable_state_dict(state["policy"])
-    meta = {"run": str(args.run), "learner_iteration": int(state["iteration"]), **dataclasses.asdict(spec)}
+    policy, spec, iteration = trained_policy(args.run)
+    meta = {"run": str(args.run), "learner_iteration": iteration, **dataclasses.asdict(spec)}
     export_policy(policy, args.out, meta)
-    print(f"exported {spec.method} policy (learner iteration {state['iteration']}) to {args.out}")
+    print(f"exported {spec.method} policy (learner iteration {iteration}) to {args.out}")
     return 0
 
 
