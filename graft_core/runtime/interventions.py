@@ -56,6 +56,12 @@ class OverrideChannel:
     def active(self) -> bool:
         return self._owner is not None
 
+    @property
+    def pending(self) -> bool:
+        """A commanded action is waiting for the next step to execute it."""
+        with self._lock:
+            return self._action is not None
+
     def take_over(self, owner: str) -> None:
         with self._lock:
             if self._owner not in (None, owner):

@@ -215,11 +215,11 @@ def test_takeover_steps_carry_h1_in_the_log(live, console_root):
     client.post("/api/control/take-over", headers=ALICE)
     sent = []
     for i in range(4):
-        seq = manager.frame.seq
         action = [0.3, -0.2 * (i % 2), 0.0, 0.0, 0.0, 0.0, 1.0]
         assert client.post("/api/control/action", json={"action": action}, headers=ALICE).status_code == 200
         sent.append(action)
-        wait_for(lambda s=seq: manager.frame.seq > s, 5)
+        # Send the next action only once a step has taken this one (a newer command replaces a pending one).
+        wait_for(lambda: not manager.teleop.channel.pending, 5, 0.005)
     client.post("/api/control/hand-back", headers=ALICE)
     driven = manager.teleop.driven_steps
     wait_for(lambda: manager.status()["episode"] > episode, 30)
