@@ -48,9 +48,10 @@ def split_prefix(prefix: PrefixOutput, first: int) -> tuple[PrefixOutput, Prefix
 def make_prefix_source(
     policy: GraftPolicy, buffers: ReplayBuffers, cfg: RunConfig, device: str = "cpu"
 ) -> PrefixSource:
-    fresh = FreshPrefix(policy, buffers.frames, device)
     if not cfg.cache.enabled:
-        return fresh
+        return FreshPrefix(policy, buffers.frames, device)
+    # Misses are computed at the precision the cache keeps them in.
+    fresh = FreshPrefix(policy, buffers.frames, device, bf16=cfg.cache.storage_dtype == "bfloat16")
     return CachedPrefix(fresh, PrefixKVCache.from_config(cfg.cache))
 
 

@@ -31,12 +31,20 @@ class PrefixSource(abc.ABC):
 
 
 class FreshPrefix(PrefixSource):
-    def __init__(self, policy: GraftPolicy, frames: FrameStore, device: torch.device | str = "cpu") -> None:
-        self.policy, self.frames, self.device = policy, frames, device
+    """`bf16=True` runs the prefix under bfloat16 autocast (about 1.8x faster on this CPU); the cache uses
+    it when it stores bf16 anyway, so a miss and a later hit of the same frame carry the same precision."""
+
+    def __init__(
+        self, policy: GraftPolicy, frames: FrameStore, device: torch.device | str = "cpu", bf16: bool = False
+    ) -> None:
+        self.policy, self.frames, self.device, self.bf16 = policy, frames, device, bf16
 
     def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
         obs = batch_from_frames(self.frames.get(keys), self.policy.cfg.prefix, self.device)
-        return self.policy.encode(obs)
+        device_type = torch.device(self.device).type
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.bf16):
+            out = self.policy.encode(obs)
+        return out.to(torch.float32) if self.bf16 else out
 
 
 class CachedPrefix(PrefixSource):

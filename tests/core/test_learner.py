@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from graft_core.learner import Learner
+from graft_core.model.obs import batch_from_frames
 from graft_core.model.policy import GraftPolicy
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.synthetic import synthetic_episode
@@ -129,3 +130,23 @@ def test_state_dict_resumes_exactly():
     b.step()
     for name, value in a.policy.trainable_state_dict().items():
         torch.testing.assert_close(b.policy.trainable_state_dict()[name], value, atol=1e-6, rtol=0)
+
+
+def test_bf16_cache_computes_misses_in_bf16_close_to_fp32():
+    cfg = tiny_run_config("graft")  # default cache: bf16 storage
+    learner = _learner(cfg, seed=4)
+    assert learner.prefix_source.fresh.bf16
+    keys = list(learner.buffers.frames.keys())[:6]
+    first = learner.prefix_source.get(keys)  # all misses, computed under bf16 autocast
+    again = learner.prefix_source.get(keys)  # all hits, read back from bf16 slabs
+    with torch.no_grad():
+        reference = learner.policy.encode(batch_from_frames(learner.buffers.frames.get(keys), cfg.model.prefix))
+    for name, value in first.to_tensors().items():
+        assert value.dtype == again.to_tensors()[name].dtype
+        if value.dtype == torch.bool:
+            assert torch.equal(value, reference.to_tensors()[name])
+            continue
+        assert value.dtype == torch.float32
+        torch.testing.assert_close(value, again.to_tensors()[name], atol=0, rtol=0)  # a miss and its hit agree
+        ref = reference.to_tensors()[name]
+        assert (value - ref).norm() / ref.norm().clamp_min(1e-6) < 3e-2, name
