@@ -4,9 +4,11 @@ Every cell adapts the same prior with the same 10 demonstrations of its task und
 the simulated human stepping in when the task says recovery is unlikely, then evaluates the frozen
 policy. Budget: the paper gives each method 45 minutes of robot time at 10 Hz (27,000 env steps) with the
 learner running as fast as it can beside the robot. Here the sim steps `time_compression` times faster
-than real time (the control loop is held to 10 Hz x compression) while the learner runs free on its own
-thread, so a slower learner (RL-FM) gets fewer updates in the same robot time, as on the real robot; the
-learner's compute per robot-second is 1 / compression of the paper's. A finished cell writes `cell.json`
+than real time (the control loop is held to at most 10 Hz x compression; 8x = 80 Hz is about what the
+loop sustains on two cores) while the learner runs free on its own thread, so a slower learner (RL-FM)
+gets fewer updates in the same robot time, as on the real robot; the learner's compute per robot-second
+is about 1 / compression of the paper's. Each cell records the loop rate it actually reached and its
+learner updates, so the mapping can be checked cell by cell. A finished cell writes `cell.json`
 and is never run again; an interrupted cell resumes from its run folder.
 """
 
@@ -40,7 +42,7 @@ class SuccessBenchConfig:
     tasks: tuple[str, ...] = TASKS
     seeds: tuple[int, ...] = (0, 1, 2)
     budget_steps: int = 27_000  # the paper's 45 minutes at 10 Hz
-    time_compression: float = 10.0  # sim steps this many times faster than real time
+    time_compression: float = 8.0  # sim steps this many times faster than real time
     eval_episodes: int = 50
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
@@ -58,7 +60,7 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
         tasks=("centrifuge_tube_load",),
         seeds=(0,),
         budget_steps=1_500,
-        time_compression=10.0,
+        time_compression=8.0,
         eval_episodes=5,
     )
 
@@ -97,6 +99,8 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "episodes": len(rows),
         "env_steps": rows[-1]["env_steps"] if rows else 0,
         "learner_updates": iteration,
+        "train_wall_s": rows[-1]["wall_s"] if rows else 0.0,
+        "loop_hz": (rows[-1]["env_steps"] / rows[-1]["wall_s"]) if rows and rows[-1]["wall_s"] > 0 else 0.0,
         "final10_successes": sum(r["autonomous_success"] for r in final),
         "final10_episodes": len(final),
         "final10_interventions": sum(r["intervened"] for r in final),
@@ -128,11 +132,39 @@ def _ensure_demos(cfg: SuccessBenchConfig, task: str) -> None:
     )
 
 
-def run_all(cfg: SuccessBenchConfig, progress: bool = True) -> list[dict]:
-    """Every cell in a fixed order (seed-major, so partial results cover every method early)."""
+def check_config(cfg: SuccessBenchConfig) -> None:
+    """Refuse unknown methods or tasks and empty grids before any cell starts."""
+    for kind, given, known in (("method", cfg.methods, METHODS), ("task", cfg.tasks, TASKS)):
+        unknown = [g for g in given if g not in known]
+        if unknown or not given:
+            raise ValueError(f"unknown or no {kind}s {unknown or list(given)}; choose from {list(known)}")
+    if not cfg.seeds or cfg.budget_steps <= 0 or cfg.time_compression <= 0 or cfg.eval_episodes <= 0:
+        raise ValueError("seeds, a positive budget, time compression and eval episode count are required")
+
+
+def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
+    """cell.json of every finished cell of this grid, in grid order."""
+    cells = []
+    for seed in cfg.seeds:
+        for task in cfg.tasks:
+            for method in cfg.methods:
+                path = cell_dir(cfg, task, method, seed) / "cell.json"
+                if path.exists():
+                    cells.append(json.loads(path.read_text()))
+    return cells
+
+
+def run_all(cfg: SuccessBenchConfig, progress: bool = True, on_cell=None) -> list[dict]:
+    """Every cell in a fixed order (seed-major, so partial results cover every method early).
+
+    `on_cell(cells_so_far)` runs after each cell, so the table and curves are current after an interruption.
+    """
+    check_config(cfg)
     cells = []
     for seed in cfg.seeds:
         for task in cfg.tasks:
             for method in cfg.methods:
                 cells.append(run_cell(cfg, task, method, seed, progress))
+                if on_cell is not None:
+                    on_cell(list(cells))
     return cells

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from pathlib import Path
@@ -94,9 +95,95 @@ def plot_curves(cfg: SuccessBenchConfig, out_path: Path) -> Path:
         axes[-1][col].set_xlabel("robot time (min at 10 Hz)")
     for row_i, (_, label) in enumerate(keys):
         axes[row_i][0].set_ylabel(label)
-    axes[0][0].legend(fontsize=8)
+    if axes[0][0].get_legend_handles_labels()[0]:
+        axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=110)
     plt.close(fig)
     return out_path
+
+
+def _by_method_task(cfg: SuccessBenchConfig, cells: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    grouped: dict[tuple[str, str], list[dict]] = {}
+    for c in cells:
+        grouped.setdefault((c["method"], c["task"]), []).append(c)
+    return grouped
+
+
+def grounding_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
+    """Share of each view's attention inside the proposal regions on the frozen evaluation episodes.
+
+    Anchor methods: the raw anchor attention A^v; rl-fm / rl-cp: the action tokens' final-layer attention.
+    Chance is the regions' share of the view's patches; 'x chance' is the share over chance, averaged over tasks.
+    """
+    grouped = _by_method_task(cfg, cells)
+    views = sorted({v for c in cells for v in c.get("grounding", {})})
+    lines = [
+        "Grounding on evaluation episodes: attention share inside the proposal regions (%), per view, "
+        "mean over seeds; chance in brackets.",
+        "",
+        "| Method | " + " | ".join(SHORT.get(t, t) for t in cfg.tasks) + " | x chance (" + ", ".join(views) + ") |",
+        "|" + "---|" * (len(cfg.tasks) + 2),
+    ]
+    for method in cfg.methods:
+        row, ratios = [method], {v: [] for v in views}
+        for task in cfg.tasks:
+            got = grouped.get((method, task), [])
+            if not got:
+                row.append("n/a")
+                continue
+            parts = []
+            for view in views:
+                share = statistics.fmean(c["grounding"].get(view, 0.0) for c in got)
+                chance = statistics.fmean(c["grounding_chance"].get(view, 0.0) for c in got)
+                parts.append(f"{view} {100 * share:.1f} ({100 * chance:.1f})")
+                if chance > 0:
+                    ratios[view].append(share / chance)
+            row.append(", ".join(parts))
+        row.append(", ".join(f"{statistics.fmean(r):.2f}" if r else "n/a" for r in ratios.values()))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
+    """What each cell actually got: learner updates and the control-loop rate reached, mean over seeds."""
+    grouped = _by_method_task(cfg, cells)
+    lines = [
+        f"Compute per cell (mean over seeds): learner updates in the budget / control loop rate reached (Hz; "
+        f"held to at most {10 * cfg.time_compression:g} Hz).",
+        "",
+        "| Method | " + " | ".join(SHORT.get(t, t) for t in cfg.tasks) + " |",
+        "|" + "---|" * (len(cfg.tasks) + 1),
+    ]
+    for method in cfg.methods:
+        row = [method]
+        for task in cfg.tasks:
+            got = grouped.get((method, task), [])
+            if not got:
+                row.append("n/a")
+                continue
+            updates = statistics.fmean(c["learner_updates"] for c in got)
+            hz = statistics.fmean(c.get("loop_hz", 0.0) for c in got)
+            row.append(f"{updates:.0f} / {hz:.0f}")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def write_report(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
+    """table.md (success, grounding, compute), cells.json and curves.png in the results folder; returns the text."""
+    total = len(cfg.methods) * len(cfg.tasks) * len(cfg.seeds)
+    text = "\n\n".join(
+        [
+            f"{len(cells)} of {total} cells finished. Budget: {cfg.budget_steps} env steps per cell = "
+            f"{cfg.robot_minutes:.1f} robot minutes at 10 Hz, sim at up to {cfg.time_compression:g}x real time.",
+            markdown_table(cfg, cells),
+            grounding_table(cfg, cells),
+            compute_table(cfg, cells),
+        ]
+    )
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    (cfg.out_dir / "table.md").write_text(text + "\n")
+    (cfg.out_dir / "cells.json").write_text(json.dumps(cells, indent=2))
+    plot_curves(cfg, cfg.out_dir / "curves.png")
+    return text

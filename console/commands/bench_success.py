@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 
@@ -15,14 +14,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", nargs="+", default=None, help="subset of tasks (default: all four)")
     parser.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all four)")
     parser.add_argument("--budget-steps", type=int, default=27_000, help="env steps per cell (27000 = 45 min at 10 Hz)")
-    parser.add_argument("--time-compression", type=float, default=10.0, help="sim speed over real time")
+    parser.add_argument("--time-compression", type=float, default=8.0, help="sim speed over real time")
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table and curves")
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.success_bench import SuccessBenchConfig, quick_config, run_all
-    from console.success_report import markdown_table, plot_curves
+    from console.success_bench import SuccessBenchConfig, check_config, finished_cells, quick_config, run_all
+    from console.success_report import write_report
 
     if args.quick:
         cfg = quick_config(args.out)
@@ -38,15 +37,15 @@ def run(args: argparse.Namespace) -> int:
             cfg = dataclasses.replace(cfg, tasks=tuple(args.tasks))
         if args.methods:
             cfg = dataclasses.replace(cfg, methods=tuple(args.methods))
+    try:
+        check_config(cfg)
+    except ValueError as err:
+        raise SystemExit(f"graft bench success: {err}") from None
     if args.report_only:
-        cells = [json.loads(p.read_text()) for p in sorted((cfg.out_dir / "runs").glob("*/*/*/cell.json"))]
+        cells = finished_cells(cfg)
     else:
-        cells = run_all(cfg)
-    table = markdown_table(cfg, cells)
-    (cfg.out_dir / "table.md").write_text(table + "\n")
-    (cfg.out_dir / "cells.json").write_text(json.dumps(cells, indent=2))
-    plot_curves(cfg, cfg.out_dir / "curves.png")
-    print(table)
+        cells = run_all(cfg, on_cell=lambda done: write_report(cfg, done))
+    print(write_report(cfg, cells))
     print(
         f"budget: {cfg.budget_steps} env steps = {cfg.robot_minutes:.1f} robot minutes at 10 Hz, "
         f"sim at {cfg.time_compression:g}x real time; results in {cfg.out_dir}"

@@ -1,0 +1,83 @@
+"""`graft bench success` bookkeeping: config checks, finished cells, and the tables built from them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from console.cli import main
+from console.success_bench import SuccessBenchConfig, cell_dir, check_config, finished_cells
+from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
+
+
+def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates=300, hz=75.0):
+    return {
+        "task": task,
+        "method": method,
+        "seed": seed,
+        "final10_successes": final10,
+        "final10_episodes": 10,
+        "eval_success_rate": eval_rate,
+        "grounding": {"side": share, "wrist": share / 2},
+        "grounding_chance": {"side": chance, "wrist": chance},
+        "learner_updates": updates,
+        "loop_hz": hz,
+    }
+
+
+def _cfg(tmp_path, **kw):
+    return SuccessBenchConfig(out_dir=tmp_path, methods=("rl-cp", "graft"), tasks=("liquid_transfer",), **kw)
+
+
+def test_mean_ci_uses_student_t_over_seeds():
+    mean, half = mean_ci([0.2, 0.4, 0.6])
+    assert mean == pytest.approx(0.4)
+    assert half == pytest.approx(4.303 * 0.2 / 3**0.5)
+    assert mean_ci([0.5]) == (0.5, 0.0)
+
+
+def test_tables_report_each_method_from_its_cells(tmp_path):
+    cfg = _cfg(tmp_path, seeds=(0, 1))
+    cells = [
+        _cell("rl-cp", "liquid_transfer", 0, 2, 0.1, updates=400, hz=70.0),
+        _cell("rl-cp", "liquid_transfer", 1, 4, 0.3, updates=200, hz=80.0),
+        _cell("graft", "liquid_transfer", 0, 9, 0.8, share=0.5, chance=0.1),
+    ]
+    table = markdown_table(cfg, cells)
+    rl_cp = next(line for line in table.splitlines() if line.startswith("| rl-cp"))
+    assert "30 ± " in rl_cp and "20 ± " in rl_cp  # final-10 mean 30 %, eval mean 20 %
+    assert "9/10 (90.0%)" in rl_cp  # the paper's liquid-transfer figure for RL-CP
+    graft = next(line for line in table.splitlines() if line.startswith("| graft"))
+    assert "| 90 / 80 |" in graft  # one seed: no interval
+    grounding = grounding_table(cfg, cells)
+    assert "side 50.0 (10.0)" in grounding and "5.00" in grounding  # 50 % inside vs 10 % chance
+    compute = compute_table(cfg, cells)
+    assert "300 / 75" in next(line for line in compute.splitlines() if line.startswith("| rl-cp"))
+
+
+def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path, capsys):
+    cfg = _cfg(tmp_path, seeds=(0,))
+    cell = _cell("rl-cp", "liquid_transfer", 0, 3, 0.25)
+    folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
+    folder.mkdir(parents=True)
+    (folder / "cell.json").write_text(json.dumps(cell))
+    assert finished_cells(cfg) == [cell]
+    text = write_report(cfg, finished_cells(cfg))
+    assert text.startswith("1 of 2 cells finished")
+    assert (tmp_path / "table.md").read_text().strip() == text
+    assert json.loads((tmp_path / "cells.json").read_text()) == [cell]
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    args = ["bench", "success", "--out", str(tmp_path), "--methods", "rl-cp", "graft"]
+    assert main([*args, "--tasks", "liquid_transfer", "--seeds", "0", "--report-only"]) == 0
+    assert "1 of 2 cells finished" in capsys.readouterr().out
+
+
+def test_unknown_method_or_task_is_refused_before_any_cell(tmp_path):
+    with pytest.raises(ValueError, match="unknown or no methods"):
+        check_config(SuccessBenchConfig(out_dir=tmp_path, methods=("rl-xx",)))
+    with pytest.raises(ValueError, match="unknown or no tasks"):
+        check_config(SuccessBenchConfig(out_dir=tmp_path, tasks=("mop_floor",)))
+    with pytest.raises(SystemExit, match="unknown or no tasks"):
+        main(["bench", "success", "--out", str(tmp_path), "--tasks", "mop_floor"])
+    assert not (tmp_path / "runs").exists()
