@@ -215,9 +215,12 @@ class LabTask(gym.Env):
         ncon = self.data.ncon
         if ncon == 0:
             return False
-        pairs = self.data.contact.geom[:ncon]
-        in_a, in_b = np.isin(pairs, geoms_a), np.isin(pairs, geoms_b)
-        return bool(np.any((in_a[:, 0] & in_b[:, 1]) | (in_a[:, 1] & in_b[:, 0])))
+        # A per-geom bit table (1: in a, 2: in b) is far cheaper than np.isin, which sorts, every step.
+        table = np.zeros(self.model.ngeom, dtype=np.uint8)
+        table[np.asarray(geoms_a, dtype=np.intp)] |= 1
+        table[np.asarray(geoms_b, dtype=np.intp)] |= 2
+        codes = table[self.data.contact.geom[:ncon]]  # (ncon, 2)
+        return bool(np.any((codes[:, 0] & 1) & (codes[:, 1] >> 1) | (codes[:, 1] & 1) & (codes[:, 0] >> 1)))
 
     def geoms_of(self, *body_names: str) -> np.ndarray:
         body_ids = [self.model.body(name).id for name in body_names]
