@@ -66,6 +66,7 @@ class LabTask(gym.Env):
     instruction = ""
     tool = "gripper"
     default_max_steps = 200
+    takeover_margin_steps = 60  # see late()
     workspace_z_min = 0.012  # m, lowest TCP target (fingertips then clear the table by 2 mm)
     side_camera_pos = np.array([0.62, -0.36, 0.30])
     side_camera_target = np.array([0.45, 0.0, 0.04])
@@ -132,7 +133,15 @@ class LabTask(gym.Env):
 
     def recoverable(self) -> bool:
         """False when autonomous recovery is unlikely: the cue for a (simulated) human to intervene."""
-        return True
+        return not self.late()
+
+    def late(self) -> bool:
+        """Only the time the expert needs to finish is left: a person stepping in now can still succeed.
+
+        `takeover_margin_steps` is about 1.5x the expert's mean episode length; with it the expert finishes
+        from a stalled start on every seed tried, with 15 % of the episode left it never did.
+        """
+        return self.steps >= self.max_steps - min(self.takeover_margin_steps, self.max_steps // 2)
 
     def diagnose_timeout(self) -> str:
         """The failure mode of an episode that ran out of time with no event recorded."""

@@ -36,6 +36,7 @@ class CentrifugeTubeLoad(LabTask):
     instruction = "Pick up the centrifuge tube and load it into the marked slot of the rotor."
     tool = "gripper"
     default_max_steps = 220
+    takeover_margin_steps = 90  # about 1.5x the expert's mean length
     side_camera_pos = np.array([0.64, -0.26, 0.24])
     side_camera_target = np.array([0.43, -0.015, 0.02])
 
@@ -196,8 +197,7 @@ class CentrifugeTubeLoad(LabTask):
             return False
         resting_on_rotor = not self.grasped() and self.was_carried and self.tube_bottom()[2] > ROTOR_HEIGHT - 0.003
         tilted = self.tube_tilt() > 0.3
-        late = self.steps > 0.85 * self.max_steps
-        return not (resting_on_rotor or tilted or self.jam_steps > 5 or late)
+        return not (resting_on_rotor or tilted or self.jam_steps > 5 or self.late())
 
     def shaped_terms(self) -> dict[str, float]:
         tcp = self.arm_state().tcp_pos_world

@@ -44,6 +44,7 @@ class LiquidTransfer(LabTask):
     instruction = "Transfer 100 uL of liquid from the reservoir into the marked well."
     tool = "pipette_tip"
     default_max_steps = 200
+    takeover_margin_steps = 95  # about 1.5x the expert's mean length
     workspace_z_min = 0.002
     side_camera_pos = np.array([0.62, -0.20, 0.30])
     side_camera_target = np.array([0.445, -0.005, 0.0])
@@ -221,7 +222,7 @@ class LiquidTransfer(LabTask):
     def recoverable(self) -> bool:
         if self.terminal_failure is not None:
             return False
-        return not (self.wall_steps > 5 or self.steps > 0.85 * self.max_steps)
+        return not (self.wall_steps > 5 or self.late())
 
     def shaped_terms(self) -> dict[str, float]:
         tip = self.tip_end()

@@ -36,6 +36,7 @@ class PetriDishDelid(LabTask):
     instruction = "Remove the lid from the Petri dish and hold it above the dish."
     tool = "gripper"
     default_max_steps = 150
+    takeover_margin_steps = 50  # about 1.5x the expert's mean length
     side_camera_pos = np.array([0.60, -0.17, 0.17])
     side_camera_target = np.array([0.45, 0.0, 0.012])
 
@@ -176,8 +177,7 @@ class PetriDishDelid(LabTask):
         if self.terminal_failure is not None:
             return False
         cocked = self.lid_tilt() > 0.3 and not self.grasped()
-        late = self.steps > 0.85 * self.max_steps
-        return not (cocked or not self.base_seated() or late)
+        return not (cocked or not self.base_seated() or self.late())
 
     def shaped_terms(self) -> dict[str, float]:
         tcp = self.arm_state().tcp_pos_world

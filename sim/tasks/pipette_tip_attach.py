@@ -40,6 +40,7 @@ class PipetteTipAttach(LabTask):
     instruction = "Attach a pipette tip from the rack onto the pipette."
     tool = "pipette"
     default_max_steps = 150
+    takeover_margin_steps = 50  # about 1.5x the expert's mean length
     workspace_z_min = 0.02
     side_camera_pos = np.array([0.60, -0.16, 0.16])
     side_camera_target = np.array([0.45, 0.0, 0.03])
@@ -180,7 +181,7 @@ class PipetteTipAttach(LabTask):
             return False
         radial, depth = self.insertion(self.nearest_tip())
         about_to_strike = self.seated is None and depth > -0.002 and ALIGN_TOLERANCE < radial < 0.008
-        return not (about_to_strike or self.steps > 0.85 * self.max_steps)
+        return not (about_to_strike or self.late())
 
     def shaped_terms(self) -> dict[str, float]:
         radial, depth = self.insertion(self.nearest_tip())

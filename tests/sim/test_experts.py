@@ -64,3 +64,28 @@ def test_noisy_expert_still_mostly_succeeds() -> None:
     env = sim.make("centrifuge_tube_load", render=False)
     expert = sim.make_expert(env, noise=0.2, seed=0)
     assert sum(_episode(env, expert.act, seed)["success"] for seed in range(5)) >= 4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_expert_taking_over_when_late_still_finishes(name: str) -> None:
+    """A policy that wandered until `late()` leaves the simulated human enough time to complete the task."""
+    env = sim.make(name, render=False)
+    rng = np.random.default_rng(1)
+    successes = 0
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        expert = sim.make_expert(env, seed=seed)
+        done, took_over_at = False, None
+        while not done:
+            if env.recoverable():
+                action = np.zeros(7, dtype=np.float32)
+                action[:3] = rng.normal(0.0, 0.3, 3)  # small aimless motions
+            else:
+                took_over_at = env.steps if took_over_at is None else took_over_at
+                action = expert.act(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        assert took_over_at is not None and took_over_at <= env.max_steps - env.takeover_margin_steps
+        successes += bool(info["success"])
+    assert successes >= 2, successes

@@ -169,3 +169,15 @@ def test_recoverable_is_a_judgement(name: str) -> None:
     env = sim.make(name, render=False)
     env.reset(seed=0)
     assert env.recoverable() is True
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_late_leaves_the_expert_its_margin(name: str) -> None:
+    env = sim.make(name, render=False)
+    env.reset(seed=0)
+    assert not env.late()
+    env.steps = env.max_steps - env.takeover_margin_steps - 1
+    assert not env.late()
+    env.steps += 1
+    assert env.late() and not env.recoverable()
+    assert 0 < env.takeover_margin_steps < env.max_steps / 2  # the policy keeps most of the episode
