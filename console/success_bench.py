@@ -65,6 +65,16 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
     )
 
 
+def portable_path(path: Path) -> str:
+    """`path` relative to the working directory when it lies inside it, so committed run.json files name no
+    machine's folders and a clone elsewhere resumes the same cells."""
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def cell_dir(cfg: SuccessBenchConfig, task: str, method: str, seed: int) -> Path:
     return cfg.out_dir / "runs" / task / method / f"s{seed}"
 
@@ -79,8 +89,8 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         task=task,
         method=method,
         seed=seed,
-        prior_dir=str(cfg.prior_dir),
-        demos_dir=str(cfg.out_dir / "demos" / task),
+        prior_dir=portable_path(cfg.prior_dir),
+        demos_dir=portable_path(cfg.out_dir / "demos" / task),
         simulated_human=True,
         realtime_hz=10.0 * cfg.time_compression,
         learner_threads=cfg.learner_threads,

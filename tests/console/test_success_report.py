@@ -7,7 +7,7 @@ import json
 import pytest
 
 from console.cli import main
-from console.success_bench import SuccessBenchConfig, cell_dir, check_config, finished_cells
+from console.success_bench import SuccessBenchConfig, cell_dir, check_config, finished_cells, portable_path
 from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
 
 
@@ -81,3 +81,12 @@ def test_unknown_method_or_task_is_refused_before_any_cell(tmp_path):
     with pytest.raises(SystemExit, match="unknown or no tasks"):
         main(["bench", "success", "--out", str(tmp_path), "--tasks", "mop_floor"])
     assert not (tmp_path / "runs").exists()
+
+
+def test_run_specs_name_paths_relative_to_the_checkout(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "graft_core" / "assets").mkdir(parents=True)
+    assert portable_path(tmp_path / "graft_core" / "assets" / "prior") == "graft_core/assets/prior"
+    assert portable_path("results/success/demos/x") == "results/success/demos/x"
+    outside = tmp_path.parent / "elsewhere"
+    assert portable_path(outside) == str(outside.resolve())
