@@ -15,6 +15,7 @@ and is never run again; an interrupted cell resumes from its run folder.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from pathlib import Path
 from console.evaluation import evaluate
 from console.run_factory import RunSpec
 from console.training import Budget, open_run, train, trained_policy
-from graft_core.checkpoint import DEFAULT_PRIOR_DIR
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, WEIGHTS_FILE
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
 METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
@@ -65,6 +66,12 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
     )
 
 
+def prior_fingerprint(prior_dir: Path) -> str:
+    """The first 16 hex digits of the prior weights' SHA-256: every cell of one table shares one prior."""
+    digest = hashlib.sha256((Path(prior_dir) / WEIGHTS_FILE).read_bytes()).hexdigest()
+    return digest[:16]
+
+
 def portable_path(path: Path) -> str:
     """`path` relative to the working directory when it lies inside it, so committed run.json files name no
     machine's folders and a clone elsewhere resumes the same cells."""
@@ -83,8 +90,15 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
     done = run_dir / "cell.json"
+    prior = prior_fingerprint(cfg.prior_dir)
     if done.exists():
-        return json.loads(done.read_text())
+        cell = json.loads(done.read_text())
+        if cell.get("prior") != prior:
+            raise RuntimeError(
+                f"{done} was made from prior {cell.get('prior')}, not the current {prior}: "
+                "give the new prior its own --out"
+            )
+        return cell
     spec = RunSpec(
         task=task,
         method=method,
@@ -121,6 +135,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "grounding_chance": result.chance,
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
+        "prior": prior,
     }
     done.write_text(json.dumps(cell, indent=2))
     return cell

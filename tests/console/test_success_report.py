@@ -7,7 +7,15 @@ import json
 import pytest
 
 from console.cli import main
-from console.success_bench import SuccessBenchConfig, cell_dir, check_config, finished_cells, portable_path
+from console.success_bench import (
+    SuccessBenchConfig,
+    cell_dir,
+    check_config,
+    finished_cells,
+    portable_path,
+    prior_fingerprint,
+    run_cell,
+)
 from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
 
 
@@ -90,3 +98,18 @@ def test_run_specs_name_paths_relative_to_the_checkout(tmp_path, monkeypatch):
     assert portable_path("results/success/demos/x") == "results/success/demos/x"
     outside = tmp_path.parent / "elsewhere"
     assert portable_path(outside) == str(outside.resolve())
+
+
+def test_a_cell_from_another_prior_is_refused_not_mixed_in(tmp_path):
+    prior = tmp_path / "prior"
+    prior.mkdir()
+    (prior / "model.safetensors").write_bytes(b"weights of the new prior")
+    cfg = SuccessBenchConfig(out_dir=tmp_path / "out", prior_dir=prior)
+    folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
+    folder.mkdir(parents=True)
+    (folder / "cell.json").write_text(json.dumps({**_cell("graft", "liquid_transfer", 0, 1, 0.1), "prior": "0" * 16}))
+    with pytest.raises(RuntimeError, match="give the new prior its own --out"):
+        run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
+    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), "prior": prior_fingerprint(prior)}
+    (folder / "cell.json").write_text(json.dumps(same))
+    assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
