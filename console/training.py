@@ -38,13 +38,19 @@ class Budget:
 
 
 def save_learner(run: Run) -> Path:
+    """Write the learner checkpoint atomically. While the learner thread runs, it writes the checkpoint at
+    its next iteration boundary and this returns at once, so the control loop never waits on an update."""
     path = run.run_dir / LEARNER_CHECKPOINT
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = run.runtime.learner.state_dict()
-    state["episodes"] = run.runtime.episode_index
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    episodes = run.runtime.episode_index
+
+    def write(state: dict) -> None:
+        state["episodes"] = episodes
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+
+    run.runtime.learner_thread.snapshot(write)
     return path
 
 
