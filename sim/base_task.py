@@ -132,8 +132,15 @@ class LabTask(gym.Env):
         raise NotImplementedError
 
     def recoverable(self) -> bool:
-        """False when autonomous recovery is unlikely: the cue for a (simulated) human to intervene."""
-        return not self.late()
+        """False when autonomous recovery is unlikely: the cue for a (simulated) human to intervene.
+
+        That is an irreversible failure, `late()`, or the task's own sign of trouble (`in_trouble()`).
+        """
+        return self.terminal_failure is None and not self.late() and not self.in_trouble()
+
+    def in_trouble(self) -> bool:
+        """The task's own sign that the policy will not recover alone (a tilted tube, a cocked lid, ...)."""
+        return False
 
     def late(self) -> bool:
         """Only the time the expert needs to finish is left: a person stepping in now can still succeed.

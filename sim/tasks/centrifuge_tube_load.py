@@ -192,12 +192,10 @@ class CentrifugeTubeLoad(LabTask):
             return "misalignment"
         return "timeout"
 
-    def recoverable(self) -> bool:
-        if self.terminal_failure is not None:
-            return False
+    def in_trouble(self) -> bool:
         resting_on_rotor = not self.grasped() and self.was_carried and self.tube_bottom()[2] > ROTOR_HEIGHT - 0.003
         tilted = self.tube_tilt() > 0.3
-        return not (resting_on_rotor or tilted or self.jam_steps > 5 or self.late())
+        return resting_on_rotor or tilted or self.jam_steps > 5
 
     def shaped_terms(self) -> dict[str, float]:
         tcp = self.arm_state().tcp_pos_world

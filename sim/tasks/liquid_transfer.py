@@ -219,10 +219,8 @@ class LiquidTransfer(LabTask):
             return "misalignment"
         return "timeout"
 
-    def recoverable(self) -> bool:
-        if self.terminal_failure is not None:
-            return False
-        return not (self.wall_steps > 5 or self.late())
+    def in_trouble(self) -> bool:
+        return self.wall_steps > 5
 
     def shaped_terms(self) -> dict[str, float]:
         tip = self.tip_end()

@@ -173,11 +173,9 @@ class PetriDishDelid(LabTask):
             return "misalignment"
         return "timeout"
 
-    def recoverable(self) -> bool:
-        if self.terminal_failure is not None:
-            return False
+    def in_trouble(self) -> bool:
         cocked = self.lid_tilt() > 0.3 and not self.grasped()
-        return not (cocked or not self.base_seated() or self.late())
+        return cocked or not self.base_seated()
 
     def shaped_terms(self) -> dict[str, float]:
         tcp = self.arm_state().tcp_pos_world

@@ -176,12 +176,9 @@ class PipetteTipAttach(LabTask):
                 return "misalignment"
         return "timeout"
 
-    def recoverable(self) -> bool:
-        if self.terminal_failure is not None:
-            return False
+    def in_trouble(self) -> bool:
         radial, depth = self.insertion(self.nearest_tip())
-        about_to_strike = self.seated is None and depth > -0.002 and ALIGN_TOLERANCE < radial < 0.008
-        return not (about_to_strike or self.late())
+        return self.seated is None and depth > -0.002 and ALIGN_TOLERANCE < radial < 0.008  # about to strike
 
     def shaped_terms(self) -> dict[str, float]:
         radial, depth = self.insertion(self.nearest_tip())

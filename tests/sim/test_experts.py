@@ -66,6 +66,20 @@ def test_noisy_expert_still_mostly_succeeds() -> None:
     assert sum(_episode(env, expert.act, seed)["success"] for seed in range(5)) >= 4
 
 
+def _wander_until_not_recoverable(env, expert, rng, took_over_at: list[int]):
+    """Small aimless motions while the task says recoverable, then the expert (its steps go to took_over_at)."""
+
+    def policy(obs: dict) -> np.ndarray:
+        if env.recoverable():
+            action = np.zeros(7, dtype=np.float32)
+            action[:3] = rng.normal(0.0, 0.3, 3)
+            return action
+        took_over_at.append(env.steps)
+        return expert.act(obs)
+
+    return policy
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", TASK_NAMES)
 def test_expert_taking_over_when_late_still_finishes(name: str) -> None:
@@ -74,18 +88,9 @@ def test_expert_taking_over_when_late_still_finishes(name: str) -> None:
     rng = np.random.default_rng(1)
     successes = 0
     for seed in range(3):
-        obs, info = env.reset(seed=seed)
-        expert = sim.make_expert(env, seed=seed)
-        done, took_over_at = False, None
-        while not done:
-            if env.recoverable():
-                action = np.zeros(7, dtype=np.float32)
-                action[:3] = rng.normal(0.0, 0.3, 3)  # small aimless motions
-            else:
-                took_over_at = env.steps if took_over_at is None else took_over_at
-                action = expert.act(obs)
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-        assert took_over_at is not None and took_over_at <= env.max_steps - env.takeover_margin_steps
+        expert = sim.make_expert(env, seed=seed)  # reads the live sim state, so it may exist before reset
+        took_over_at: list[int] = []
+        info = _episode(env, _wander_until_not_recoverable(env, expert, rng, took_over_at), seed)
+        assert took_over_at and took_over_at[0] <= env.max_steps - env.takeover_margin_steps
         successes += bool(info["success"])
     assert successes >= 2, successes
