@@ -17,7 +17,13 @@ from typing import Literal
 import numpy as np
 
 import sim
-from graft_core.episode_log import EpisodeLogWriter, episode_log_path, list_episode_logs, read_episode_summary
+from graft_core.episode_log import (
+    EXPERT_ACTION_KEY,
+    EpisodeLogWriter,
+    episode_log_path,
+    list_episode_logs,
+    read_episode_summary,
+)
 from graft_core.types import ProposalMasks
 
 ProposalMode = Literal["noisy", "exact", "none"]
@@ -78,10 +84,12 @@ def record_episode(
     try:
         t, info, terminated, truncated = 0, {}, False, False
         while not (terminated or truncated):
-            action = expert.act(obs)
+            action, clean_action = expert.act_labelled(obs)
             masks = _proposals(env, proposals, mask_rng) if proposals != "none" else None  # masks of s_t
             next_obs, reward, terminated, truncated, info = env.step(action)
-            writer.write_step(t, obs, action, reward, False, {k: info[k] for k in STEP_INFO_KEYS if k in info})
+            step_info = {k: info[k] for k in STEP_INFO_KEYS if k in info}
+            step_info[EXPERT_ACTION_KEY] = clean_action.tolist()  # the label pretraining clones (DART)
+            writer.write_step(t, obs, action, reward, False, step_info)
             if masks is not None:
                 writer.write_proposals(t, masks)
             obs, t = next_obs, t + 1

@@ -5,11 +5,15 @@ batch is an index lookup, not a walk over dicts.
 Windows follow the replay rules (`episode_windows`): a terminated demonstration contributes a window
 at every step, the tail padded with its last action, so the policy also learns to hold still at
 the goal.
+The chunk labels are the executed actions, except where a noisy scripted demonstration recorded the
+expert's noiseless action at each state (`EpisodeRecord.expert_actions`): those are cloned instead
+(DART), so the states the noise led to come with the correction back to the expert's path.
 Dimension legend: W windows, B batch, H horizon, A action dim, T_text text tokens.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,7 +33,7 @@ class DemoDataset:
     states: Tensor  # (W, 8) float32
     text_tokens: Tensor  # (W, T_text) int64
     text_mask: Tensor  # (W, T_text) bool
-    chunks: Tensor  # (W, H, A) float32 executed actions a_{j:j+H-1}
+    chunks: Tensor  # (W, H, A) float32 action labels a_{j:j+H-1} (executed, or the expert's clean ones)
     num_episodes: int
 
     @property
@@ -55,6 +59,8 @@ def demo_dataset(records: Sequence[EpisodeRecord], cfg: PrefixConfig, horizon: i
     images: dict[str, list[np.ndarray]] = {v: [] for v in cfg.views}
     states, instructions, chunks = [], [], []
     for record in records:
+        if record.expert_actions is not None:
+            record = dataclasses.replace(record, actions=record.expert_actions)  # clone the clean labels
         windows = episode_windows(record, horizon)
         for window in windows:
             _, step = window.obs_key

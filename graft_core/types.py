@@ -99,6 +99,9 @@ class EpisodeRecord:
     proposals: dict[int, ProposalMasks] = field(default_factory=dict)  # step index -> masks
     success: bool = False
     info: dict = field(default_factory=dict)  # failure mode, policy version, ...
+    # (T, A) the scripted expert's noiseless action at each s_t, where the executed actions carry
+    # injected noise (DART demonstrations); behaviour cloning clones these, replay keeps `actions`.
+    expert_actions: np.ndarray | None = None
 
     @property
     def length(self) -> int:

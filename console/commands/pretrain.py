@@ -16,10 +16,13 @@ from pathlib import Path
 
 from graft_core.pretrain import PretrainConfig
 
-# Pretraining demonstrations randomise objects within +-10 mm; adaptation and evaluation use the
-# paper's +-30 mm, so the prior has room to improve (graft_core.pretrain explains the choice).
-PRETRAIN_RANDOMIZE_RANGE = 0.01
-DEFAULT_DEMOS_PER_TASK = 40
+# Pretraining demonstrations randomise objects within +-20 mm; adaptation and evaluation use the
+# paper's +-30 mm, so the prior has room to improve (docs/pretraining.md explains the choice).
+PRETRAIN_RANDOMIZE_RANGE = 0.02
+DEFAULT_DEMOS_PER_TASK = 100
+# Executed-action noise of the pretraining demos; the clone learns the expert's clean action at the
+# states it leads to (DART). 0.4 is about the most every expert still finishes under (pipette 11/12).
+PRETRAIN_NOISE = 0.4
 # Pretraining layouts start at seed 100_000 + 1000 * --seed, clear of the adaptation and evaluation seeds.
 DEMO_SEED_OFFSET = 100_000
 
@@ -38,12 +41,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=PRETRAIN_RANDOMIZE_RANGE,
         help="object perturbation half-width of the pretraining demos, m (adaptation uses 0.03)",
     )
-    parser.add_argument("--noise", type=float, default=0.1, help="expert action noise of the pretraining demos")
+    parser.add_argument(
+        "--noise", type=float, default=PRETRAIN_NOISE, help="executed-action noise of the pretraining demos (DART)"
+    )
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--lr", type=float, default=defaults.lr, help="peak learning rate")
     parser.add_argument(
         "--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps between checkpoints"
+    )
+    parser.add_argument(
+        "--keep-checkpoints", type=int, default=defaults.keep_checkpoints, help="resumable checkpoints kept"
     )
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
@@ -131,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         lr=args.lr,
         checkpoint_every=args.checkpoint_every,
+        keep_checkpoints=args.keep_checkpoints,
         seed=args.seed,
     )
     meta = {
@@ -141,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
             "randomize_range": args.randomize_range,
             "noise": args.noise,
             "expert": "scripted",
+            "labels": "expert_action (DART: the clean action at each noisy state)",
         },
     }
     bar = tqdm(total=cfg.steps, desc="pretrain", unit="step")

@@ -10,7 +10,8 @@ unix seconds when written):
   state's wxyz quaternion state[3:7] (reordered to Foxglove's x, y, z, w).
 - `/observation`    JSON {t, time_s, wall_time, instruction, state[8]} per observation.
 - `/step`           JSON {t, time_s, wall_time, action[7], state[8], reward, intervention,
-  success, failure_mode, policy_version, info} per executed step t = 0..T-1.
+  success, failure_mode, policy_version, info} per executed step t = 0..T-1; a noisy scripted
+  demonstration keeps the expert's noiseless action under info.expert_action (the DART label).
 - `/proposals`      JSON {t, views, shape [V, K, P], masks, valid [V][K]} per annotated frame;
   masks is base64 of the (V, K, P) float32 little-endian array in C order (exact, and zstd
   compresses the mostly-0/1 values well).
@@ -35,7 +36,7 @@ Reading: `read_episode(path) -> LoadedEpisode(path, record, meta, steps)`,
 from graft_core.episode_log.directory import list_episode_logs, list_unfinished, load_episodes, load_summaries
 from graft_core.episode_log.edit import update_proposals
 from graft_core.episode_log.errors import EpisodeLogError
-from graft_core.episode_log.format import EpisodeLogConfig, camera_topic, episode_log_path
+from graft_core.episode_log.format import EXPERT_ACTION_KEY, EpisodeLogConfig, camera_topic, episode_log_path
 from graft_core.episode_log.reader import (
     EpisodeSummary,
     LoadedEpisode,
@@ -46,6 +47,7 @@ from graft_core.episode_log.reader import (
 from graft_core.episode_log.writer import EpisodeLogWriter, write_episode
 
 __all__ = [
+    "EXPERT_ACTION_KEY",
     "EpisodeLogConfig",
     "EpisodeLogError",
     "EpisodeLogWriter",

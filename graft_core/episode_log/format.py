@@ -41,6 +41,9 @@ PARTIAL_SUFFIX = ".partial"  # an episode still being written, or abandoned by a
 REWRITE_SUFFIX = ".tmp"  # a finished log being rewritten (proposal edits); never a whole episode
 
 ACTION_DIM = 7  # the action contract, used only to shape the actions of a zero-step episode
+# Step-info key of the noiseless expert action at s_t in a noisy scripted demonstration: the label
+# pretraining clones (DART); "action" stays the action that was executed.
+EXPERT_ACTION_KEY = "expert_action"
 
 
 @dataclass(frozen=True)

@@ -230,7 +230,16 @@ class _Frames:
                 proposals=dict(sorted(self.proposals.items())),
                 success=bool(meta["success"]),
                 info=dict(meta["info"]),
+                expert_actions=_expert_actions(steps, self.length, action_dim),
             )
         except (KeyError, ValueError) as e:
             raise EpisodeLogError(self.path, f"malformed episode ({type(e).__name__}: {e})") from e
         return LoadedEpisode(path=self.path, record=record, meta=meta, steps=steps)
+
+
+def _expert_actions(steps: list[dict], length: int, action_dim: int) -> np.ndarray | None:
+    """(T, A) the expert's noiseless actions when every step records one, else None."""
+    labels = [step.get("info", {}).get(fmt.EXPERT_ACTION_KEY) for step in steps]
+    if not labels or any(label is None for label in labels):
+        return None
+    return np.asarray(labels, dtype=np.float32).reshape(length, action_dim)

@@ -287,8 +287,10 @@ def write_episode(
         last = record.length - 1
         for t in range(record.length):
             step_info = (
-                {"success": record.success, "failure_mode": record.info.get("failure_mode")} if t == last else None
+                {"success": record.success, "failure_mode": record.info.get("failure_mode")} if t == last else {}
             )
+            if record.expert_actions is not None:
+                step_info[fmt.EXPERT_ACTION_KEY] = np.asarray(record.expert_actions[t], dtype=np.float32).tolist()
             writer.write_step(
                 t,
                 record.observations[t],

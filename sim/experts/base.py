@@ -22,12 +22,21 @@ class ScriptedExpert:
         self.rng = np.random.default_rng(seed)
 
     def act(self, obs: dict | None = None) -> np.ndarray:
-        action = self.plan()
+        return self.act_labelled(obs)[0]
+
+    def act_labelled(self, obs: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(executed, clean): the noisy action to execute and the expert's noiseless action at this state.
+
+        Behaviour cloning on the clean action at the states the noise led to (DART) teaches the clone
+        to correct deviations, which the executed actions alone never show.
+        """
+        clean = self.plan()
+        executed = clean.copy()
         if self.noise > 0:
             # Noise scales with the commanded motion: demos vary in their paths, yet the millimetre-level
             # final approach (small actions) stays precise enough to succeed.
-            action[:6] += self.rng.normal(0.0, self.noise, 6) * (np.abs(action[:6]) + NOISE_FLOOR)
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
+            executed[:6] += self.rng.normal(0.0, self.noise, 6) * (np.abs(clean[:6]) + NOISE_FLOOR)
+        return np.clip(executed, -1.0, 1.0).astype(np.float32), np.clip(clean, -1.0, 1.0).astype(np.float32)
 
     def plan(self) -> np.ndarray:
         raise NotImplementedError

@@ -102,6 +102,9 @@ def assert_records_equal(a: EpisodeRecord, b: EpisodeRecord) -> None:
         b.success,
     )
     assert a.info == b.info
+    assert (a.expert_actions is None) == (b.expert_actions is None)
+    if a.expert_actions is not None:
+        np.testing.assert_array_equal(a.expert_actions, b.expert_actions)
     assert_proposals_equal(a.proposals, b.proposals)
 
 
@@ -123,6 +126,15 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert (summary.success, summary.terminated, summary.truncated) == (True, True, False)
     assert summary.is_demonstration and summary.task == "pipette_transfer" and summary.method == "graft"
     assert summary.proposal_frames == [0, 6]
+
+
+def test_expert_action_labels_round_trip(tmp_path: Path) -> None:
+    record = make_record(seed=3, length=6)
+    assert read_episode(write_episode(tmp_path / "plain.mcap", record, META)).record.expert_actions is None
+    record.expert_actions = np.clip(record.actions + 0.25, -1.0, 1.0).astype(np.float32)  # (T, A)
+    loaded = read_episode(write_episode(tmp_path / "labelled.mcap", record, META))
+    assert_records_equal(record, loaded.record)  # executed actions and the labels both kept exactly
+    assert not np.array_equal(loaded.record.actions, loaded.record.expert_actions)
 
 
 def test_streaming_writer_matches_the_record(tmp_path: Path) -> None:

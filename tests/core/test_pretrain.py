@@ -114,6 +114,16 @@ def test_demo_dataset_pads_the_tail_of_a_terminated_episode(model_cfg):
     assert torch.equal(obs.images["side"][0], torch.from_numpy(records[0].observations[11]["images"]["side"]))
 
 
+def test_demo_dataset_clones_expert_labels_where_recorded(model_cfg):
+    records = _records(model_cfg, episodes=1, length=12)
+    labels = np.clip(records[0].actions * 0.5 + 0.1, -1, 1).astype(np.float32)  # (T, A)
+    labelled = dataclasses.replace(records[0], expert_actions=labels)
+    chunks = demo_dataset([labelled], model_cfg.prefix, horizon=10).chunks  # (W, H, A)
+    assert torch.equal(chunks[0], torch.from_numpy(labels[:10]))
+    assert torch.equal(chunks[11, -1], torch.from_numpy(labels[-1]))  # the padded tail too
+    assert not torch.equal(chunks[0], torch.from_numpy(records[0].actions[:10]))
+
+
 def test_random_shift_moves_content_and_keeps_pixels():
     images = torch.arange(2 * 8 * 8 * 3, dtype=torch.int64).remainder(256).to(torch.uint8).reshape(2, 8, 8, 3)
     generator = torch.Generator().manual_seed(0)

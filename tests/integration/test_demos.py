@@ -44,6 +44,9 @@ def test_recording_resumes_after_the_last_seed(tmp_path):
     records, _ = load_episodes(tmp_path)
     assert all(r.proposals == {} for r in records)
     assert not np.array_equal(records[0].actions[:5], records[1].actions[:5])  # different layouts and noise
+    for record in records:  # the expert's clean action beside every noisy executed one (DART labels)
+        assert record.expert_actions is not None and record.expert_actions.shape == record.actions.shape
+        assert not np.array_equal(record.expert_actions, record.actions)
 
 
 def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
@@ -61,7 +64,8 @@ def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
     assert (
         config["meta"]["steps"] == 2
         and config["meta"]["final_loss"] > 0
-        and "--randomize-range 0.01" in config["meta"]["command"]
+        and "--randomize-range 0.02 " in config["meta"]["command"]
+        and "--noise 0.4 " in config["meta"]["command"]
     )
     assert config["meta"]["data"]["episodes_per_task"] == {TASK: 1}
     assert (tmp_path / "exported" / WEIGHTS_FILE).stat().st_size < 25e6

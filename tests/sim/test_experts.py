@@ -66,6 +66,18 @@ def test_noisy_expert_still_mostly_succeeds() -> None:
     assert sum(_episode(env, expert.act, seed)["success"] for seed in range(5)) >= 4
 
 
+def test_labelled_action_is_the_noiseless_plan() -> None:
+    env = sim.make("petri_dish_delid", render=False)
+    env.reset(seed=3)
+    noisy = sim.make_expert(env, noise=0.4, seed=0)
+    clean = sim.make_expert(env, noise=0.0, seed=0)
+    executed, label = noisy.act_labelled()
+    assert np.array_equal(label, clean.act())  # the label ignores the noise
+    assert not np.allclose(executed, label) and np.all(np.abs(executed) <= 1.0)
+    executed, label = clean.act_labelled()
+    assert np.array_equal(executed, label)
+
+
 def _wander_until_not_recoverable(env, expert, rng, took_over_at: list[int]):
     """Small aimless motions while the task says recoverable, then the expert (its steps go to took_over_at)."""
 
