@@ -14,6 +14,7 @@ COMMAND_MODULES = (
     "console.commands.export_eval",
     "console.commands.demos",
     "console.commands.pretrain",
+    "console.commands.select_prior",
     "console.commands.console_cmd",
 )
 

@@ -66,11 +66,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def command_line(args: argparse.Namespace) -> str:
+def command_line(args: argparse.Namespace, positional: tuple[str, ...] = ()) -> str:
     """The command as it would be typed, with every option spelled out (stored in the prior's meta)."""
-    parts = ["graft", "pretrain"]
+    parts = ["graft", getattr(args, "command", None) or "pretrain", *(str(getattr(args, n)) for n in positional)]
     for name, value in sorted(vars(args).items()):
-        if name in ("handler", "command") or value is None:
+        if name in ("handler", "command", *positional) or value is None:
             continue
         flag = "--" + name.replace("_", "-")
         parts += [flag, *map(str, value)] if isinstance(value, list) else [flag, str(value)]

@@ -71,3 +71,15 @@ def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
     assert (tmp_path / "exported" / WEIGHTS_FILE).stat().st_size < 25e6
     policy = policy_from_prior(tmp_path / "exported", "graft")
     assert policy.anchors is not None and policy.cfg.prefix.image_size == 128
+
+
+    # closed-loop selection over the run's two kept checkpoints, exported as a prior
+    selected = tmp_path / "selected"
+    argv = ["select-prior", str(tmp_path / "run"), "--tasks", TASK, "--episodes", "1", "--export", str(selected)]
+    assert main(argv) == 0
+    meta = read_config(selected)["meta"]
+    assert meta["command"].startswith("graft pretrain") and meta["steps"] in (1, 2)
+    assert meta["selection"]["command"].startswith(f"graft select-prior {tmp_path / 'run'} ")
+    assert [s["step"] for s in meta["selection"]["scores"]] == [1, 2]
+    assert meta["selection"]["selected"] == f"step_{meta['steps']:07d}"
+    assert policy_from_prior(selected, "rl-cp").cfg.prefix.image_size == 128
