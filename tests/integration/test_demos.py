@@ -72,7 +72,6 @@ def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
     policy = policy_from_prior(tmp_path / "exported", "graft")
     assert policy.anchors is not None and policy.cfg.prefix.image_size == 128
 
-
     # closed-loop selection over the run's two kept checkpoints, exported as a prior
     selected = tmp_path / "selected"
     argv = ["select-prior", str(tmp_path / "run"), "--tasks", TASK, "--episodes", "1", "--export", str(selected)]
