@@ -5,9 +5,9 @@ batch is an index lookup, not a walk over dicts.
 Windows follow the replay rules (`episode_windows`): a terminated demonstration contributes a window
 at every step, the tail padded with its last action, so the policy also learns to hold still at
 the goal.
-The chunk labels are the executed actions, except where a noisy scripted demonstration recorded the
-expert's noiseless action at each state (`EpisodeRecord.expert_actions`): those are cloned instead
-(DART), so the states the noise led to come with the correction back to the expert's path.
+The chunk labels are the executed actions, or with `expert_labels` the expert's noiseless action at
+each state that noisy scripted demonstrations record (`EpisodeRecord.expert_actions`, DART): the
+states the noise led to then come with the correction back to the expert's path.
 Dimension legend: W windows, B batch, H horizon, A action dim, T_text text tokens.
 """
 
@@ -51,15 +51,20 @@ class DemoDataset:
         return obs, self.chunks[windows]
 
 
-def demo_dataset(records: Sequence[EpisodeRecord], cfg: PrefixConfig, horizon: int) -> DemoDataset:
-    """Stack the start frame and chunk of every window of `records` (images must match cfg.image_size)."""
+def demo_dataset(
+    records: Sequence[EpisodeRecord], cfg: PrefixConfig, horizon: int, expert_labels: bool = False
+) -> DemoDataset:
+    """Stack the start frame and chunk of every window of `records` (images must match cfg.image_size);
+    `expert_labels`: chunks of the expert's noiseless actions instead of the executed ones."""
     if not records:
         raise ValueError("pretraining needs at least one demonstration episode")
     size = cfg.image_size
     images: dict[str, list[np.ndarray]] = {v: [] for v in cfg.views}
     states, instructions, chunks = [], [], []
     for record in records:
-        if record.expert_actions is not None:
+        if expert_labels:
+            if record.expert_actions is None:
+                raise ValueError(f"episode {record.episode_id!r} has no expert action labels (not a scripted demo?)")
             record = dataclasses.replace(record, actions=record.expert_actions)  # clone the clean labels
         windows = episode_windows(record, horizon)
         for window in windows:

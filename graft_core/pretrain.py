@@ -75,6 +75,9 @@ class PretrainConfig:
     lambda_bc: float = 1.0  # MSE of the one-step consistency sample to the demonstrated chunk
     anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
     shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
+    # Clone the expert's noiseless action at each state (EpisodeRecord.expert_actions, DART) instead of
+    # the executed noisy one; every demonstration must then carry those labels.
+    expert_labels: bool = False
     checkpoint_every: int = 250  # steps between resumable checkpoints (a few minutes of work)
     keep_checkpoints: int = 2  # older checkpoints are deleted
     # bf16 autocast for the prefix, most of the compute (15-20 % faster on a CPU with bf16 matrix units);
@@ -233,7 +236,7 @@ def pretrain(
     out_dir = Path(out_dir)
     torch.set_num_threads(cfg.num_threads)
     model_cfg = prior_config(model_cfg)
-    dataset = demo_dataset(records, model_cfg.prefix, model_cfg.expert.horizon)
+    dataset = demo_dataset(records, model_cfg.prefix, model_cfg.expert.horizon, cfg.expert_labels)
     run_meta = {
         **(meta or {}),
         "pretrain": dataclasses.asdict(cfg),

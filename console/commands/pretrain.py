@@ -16,13 +16,11 @@ from pathlib import Path
 
 from graft_core.pretrain import PretrainConfig
 
-# Pretraining demonstrations randomise objects within +-20 mm; adaptation and evaluation use the
+# Pretraining demonstrations randomise objects within +-10 mm; adaptation and evaluation use the
 # paper's +-30 mm, so the prior has room to improve (docs/pretraining.md explains the choice).
-PRETRAIN_RANDOMIZE_RANGE = 0.02
-DEFAULT_DEMOS_PER_TASK = 100
-# Executed-action noise of the pretraining demos; the clone learns the expert's clean action at the
-# states it leads to (DART). 0.4 is about the most every expert still finishes under (pipette 11/12).
-PRETRAIN_NOISE = 0.4
+PRETRAIN_RANDOMIZE_RANGE = 0.01
+DEFAULT_DEMOS_PER_TASK = 40
+PRETRAIN_NOISE = 0.1  # relative noise on the expert's executed actions
 # Pretraining layouts start at seed 100_000 + 1000 * --seed, clear of the adaptation and evaluation seeds.
 DEMO_SEED_OFFSET = 100_000
 
@@ -41,8 +39,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=PRETRAIN_RANDOMIZE_RANGE,
         help="object perturbation half-width of the pretraining demos, m (adaptation uses 0.03)",
     )
+    parser.add_argument("--noise", type=float, default=PRETRAIN_NOISE, help="expert action noise of the demos")
     parser.add_argument(
-        "--noise", type=float, default=PRETRAIN_NOISE, help="executed-action noise of the pretraining demos (DART)"
+        "--labels",
+        choices=("executed", "expert"),
+        default="executed",
+        help="clone the executed (noisy) actions, or the expert's noiseless action at each state (DART)",
     )
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -140,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         lr=args.lr,
         checkpoint_every=args.checkpoint_every,
         keep_checkpoints=args.keep_checkpoints,
+        expert_labels=args.labels == "expert",
         seed=args.seed,
     )
     meta = {
@@ -150,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
             "randomize_range": args.randomize_range,
             "noise": args.noise,
             "expert": "scripted",
-            "labels": "expert_action (DART: the clean action at each noisy state)",
+            "labels": args.labels,
         },
     }
     bar = tqdm(total=cfg.steps, desc="pretrain", unit="step")

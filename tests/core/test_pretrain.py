@@ -114,14 +114,19 @@ def test_demo_dataset_pads_the_tail_of_a_terminated_episode(model_cfg):
     assert torch.equal(obs.images["side"][0], torch.from_numpy(records[0].observations[11]["images"]["side"]))
 
 
-def test_demo_dataset_clones_expert_labels_where_recorded(model_cfg):
+def test_demo_dataset_clones_expert_labels_when_asked(model_cfg, tmp_path):
     records = _records(model_cfg, episodes=1, length=12)
     labels = np.clip(records[0].actions * 0.5 + 0.1, -1, 1).astype(np.float32)  # (T, A)
     labelled = dataclasses.replace(records[0], expert_actions=labels)
-    chunks = demo_dataset([labelled], model_cfg.prefix, horizon=10).chunks  # (W, H, A)
+    chunks = demo_dataset([labelled], model_cfg.prefix, horizon=10, expert_labels=True).chunks  # (W, H, A)
     assert torch.equal(chunks[0], torch.from_numpy(labels[:10]))
     assert torch.equal(chunks[11, -1], torch.from_numpy(labels[-1]))  # the padded tail too
-    assert not torch.equal(chunks[0], torch.from_numpy(records[0].actions[:10]))
+    executed = demo_dataset([labelled], model_cfg.prefix, horizon=10).chunks  # the default: executed actions
+    assert torch.equal(executed[0], torch.from_numpy(records[0].actions[:10]))
+    with pytest.raises(ValueError, match="no expert action labels"):
+        demo_dataset(records, model_cfg.prefix, horizon=10, expert_labels=True)
+    with pytest.raises(ValueError, match="no expert action labels"):  # pretraining asks for them by config
+        pretrain(records, model_cfg, _cfg(steps=1, expert_labels=True), tmp_path)
 
 
 def test_random_shift_moves_content_and_keeps_pixels():
