@@ -251,6 +251,8 @@ def pretrain(
     optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)  # batches, augmentation, noise, anchor dropout
 
+    for head in (prior.flow_head, prior.consistency_head):
+        head.expert.state_norm.fit(dataset.states)  # (W, 8): a resumed run loads the same values
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)
     if existing:

@@ -1,4 +1,5 @@
-"""`graft export` (the deployable policy of a run) and `graft eval` (a frozen policy on a sim task)."""
+"""`graft export` (a run's deployable policy), `graft eval` (a frozen policy on a sim task) and
+`graft open-loop` (a policy's chunks against the scripted expert's)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--out", type=Path, default=None, help="also write the result as JSON")
     evaluate.set_defaults(handler=run_eval)
 
+    fit = subparsers.add_parser("open-loop", help="a policy's chunks against the scripted expert's, per action dim")
+    fit.add_argument("policy", type=Path, help="exported policy folder, or a prior folder with --method")
+    fit.add_argument("--task", required=True)
+    fit.add_argument("--episodes", type=int, default=5, help="expert episodes to query the policy along")
+    fit.add_argument("--method", default=None, help="when POLICY is a prior: which method's policy to build")
+    fit.add_argument("--seed", type=int, default=1_000_000, help="first episode seed")
+    fit.add_argument("--randomize-range", type=float, default=0.03, help="object perturbation half-width, m")
+    fit.set_defaults(handler=run_open_loop)
+
 
 def run_export(args: argparse.Namespace) -> int:
     from console.training import trained_policy
@@ -35,17 +45,21 @@ def run_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_eval(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from console.evaluation import evaluate
+def _policy(args: argparse.Namespace):
     from graft_core.checkpoint import policy_from_prior, read_config
     from graft_core.deploy import load_policy
 
     if read_config(args.policy).get("kind") == "prior":
-        policy = policy_from_prior(args.policy, args.method or "graft").eval()
-    else:
-        policy = load_policy(args.policy)
+        return policy_from_prior(args.policy, args.method or "graft").eval()
+    return load_policy(args.policy)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from console.evaluation import evaluate
+
+    policy = _policy(args)
     bar = tqdm(total=args.episodes, unit="episode")
 
     def progress(done: int, result) -> None:
@@ -60,4 +74,16 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"grounding {view}: {share:.3f} of attention inside proposals (chance {result.chance[view]:.3f})")
     if args.out is not None:
         args.out.write_text(json.dumps({**dataclasses.asdict(result), "success_rate": result.success_rate}, indent=2))
+    return 0
+
+
+def run_open_loop(args: argparse.Namespace) -> int:
+    from console.open_loop import ACTION_NAMES, open_loop_fit
+
+    fit = open_loop_fit(_policy(args), args.task, args.episodes, args.seed, args.randomize_range)
+    mm = 1000 * args.randomize_range
+    print(f"{args.task}: {fit.queries} chunks along {fit.episodes} expert episodes (objects within +-{mm:g} mm)")
+    print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
+    print(f"{'rms error':<18}" + "".join(f"{v:>9.3f}" for v in fit.rms_error))
+    print(f"{'expert mean |a|':<18}" + "".join(f"{v:>9.3f}" for v in fit.mean_abs_action))
     return 0

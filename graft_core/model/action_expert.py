@@ -23,6 +23,7 @@ from graft_core.model.layers import (
     split_heads,
 )
 from graft_core.model.prefix import PrefixEncoder
+from graft_core.model.state_norm import StateNormalizer
 from graft_core.types import PrefixOutput
 
 
@@ -59,6 +60,7 @@ class ActionExpert(nn.Module):
     def __init__(self, cfg: ExpertConfig, prefix: PrefixEncoder) -> None:
         super().__init__()
         self.cfg = cfg
+        self.state_norm = StateNormalizer(cfg.state_dim)  # fitted by pretraining
         self.state_in = nn.Linear(cfg.state_dim, cfg.width)
         self.action_in = nn.Linear(cfg.action_dim, cfg.width)
         self.time_in = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
@@ -86,7 +88,7 @@ class ActionExpert(nn.Module):
         b = state.shape[0]
         cfg = self.cfg
         time_token = self.time_in(sinusoidal_embedding(time, cfg.width))[:, None]  # (B, 1, d_e)
-        parts = [self.state_in(state)[:, None]]  # (B, 1, d_e)
+        parts = [self.state_in(self.state_norm(state))[:, None]]  # (B, 1, d_e)
         if anchor_tokens is not None:
             parts.append(anchor_tokens)
         parts += [time_token, self.action_in(noisy_actions) + self.action_pos]  # (B, H, d_e)

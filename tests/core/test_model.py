@@ -116,3 +116,30 @@ def test_wrong_image_size_is_a_clear_error():
     obs.images["side"] = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
     with pytest.raises(ValueError, match="expected images of shape"):
         policy.encode(obs)
+
+
+def test_state_normalizer_standardises_with_a_floor():
+    from graft_core.model.state_norm import MIN_STD, StateNormalizer
+
+    rng = np.random.default_rng(0)
+    states = torch.from_numpy(rng.normal([0.4, 0.0, 0.1, 1.0], [0.03, 0.05, 0.04, 0.0], (500, 4)).astype(np.float32))
+    norm = StateNormalizer(4)
+    assert torch.equal(norm(states), states)  # identity until fitted
+    norm.fit(states)
+    out = norm(states)  # (N, 4)
+    assert torch.allclose(out[:, :3].mean(0), torch.zeros(3), atol=1e-4)
+    assert torch.allclose(out[:, :3].std(0, unbiased=False), torch.ones(3), atol=1e-4)
+    assert norm.std[3] == MIN_STD and torch.allclose(out[:, 3], torch.zeros(500))  # constant: not blown up
+    assert set(norm.state_dict()) == {"mean", "std"}  # buffers: saved with the weights, never trained
+    assert list(norm.parameters()) == []
+
+
+def test_the_expert_reads_the_standardised_state():
+    cfg = tiny_run_config("rl-cp").model
+    policy = GraftPolicy(cfg).eval()
+    episode = synthetic_episode("e", 1, cfg.prefix, np.random.default_rng(0))
+    obs = batch_from_observations(episode.observations[:1], cfg.prefix)
+    before = policy.infer(obs, torch.Generator().manual_seed(0)).actions
+    policy.head.expert.state_norm.mean += 0.5  # another fit changes what the expert sees
+    after = policy.infer(obs, torch.Generator().manual_seed(0)).actions
+    assert not torch.allclose(before, after)

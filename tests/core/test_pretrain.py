@@ -96,6 +96,16 @@ def test_resume_refuses_different_settings(model_cfg, tmp_path):
         pretrain(records, model_cfg, _cfg(steps=5, lr=5e-4), tmp_path)
 
 
+def test_pretraining_fits_the_state_statistics_of_its_demonstrations(model_cfg, tmp_path):
+    records = _records(model_cfg)
+    states = demo_dataset(records, model_cfg.prefix, horizon=10).states  # (W, 8)
+    result = pretrain(records, model_cfg, _cfg(steps=1), tmp_path)
+    for head in (result.prior.flow_head, result.prior.consistency_head):
+        assert torch.allclose(head.expert.state_norm.mean, states.mean(0))
+    policy = policy_from_prior(result.prior_dir, "rl-cp")  # the statistics travel with the prior
+    assert torch.equal(policy.head.expert.state_norm.std, result.prior.consistency_head.expert.state_norm.std)
+
+
 def test_the_written_prior_builds_every_method(model_cfg, tmp_path):
     result = pretrain(_records(model_cfg), model_cfg, _cfg(steps=2), tmp_path, meta={"command": "graft pretrain"})
     assert load_prior(result.prior_dir).cfg.anchors.enabled

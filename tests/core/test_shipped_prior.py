@@ -21,6 +21,14 @@ def test_shipped_prior_is_small_enough_and_says_how_it_was_made():
     assert meta["command"].startswith("graft pretrain") and "--seed" in meta["command"]
 
 
+def test_shipped_prior_standardises_the_state_with_fitted_statistics():
+    prior = load_prior()
+    for head in (prior.flow_head, prior.consistency_head):
+        norm = head.expert.state_norm
+        assert not torch.equal(norm.std, torch.ones_like(norm.std))  # fitted to the demonstrations
+        assert 0.3 < float(norm.mean[0]) < 0.6  # the TCP's x over the bench, in metres
+
+
 @pytest.mark.parametrize("method", sorted(METHODS))
 def test_shipped_prior_loads_into_every_method_and_acts(method):
     prior = load_prior()
