@@ -1,5 +1,6 @@
-"""`graft export` (a run's deployable policy), `graft eval` (a frozen policy on a sim task) and
-`graft open-loop` (a policy's chunks against the scripted expert's)."""
+"""`graft export` (a run's deployable policy), `graft eval` (a frozen policy on a sim task),
+`graft open-loop` (a policy's chunks against the scripted expert's) and `graft state-probe` (what the
+state alone predicts of demonstrated chunks)."""
 
 from __future__ import annotations
 
@@ -32,6 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit.add_argument("--seed", type=int, default=1_000_000, help="first episode seed")
     fit.add_argument("--randomize-range", type=float, default=0.03, help="object perturbation half-width, m")
     fit.set_defaults(handler=run_open_loop)
+
+    probe = subparsers.add_parser("state-probe", help="how well the state alone predicts demonstrated chunks")
+    probe.add_argument("demos", type=Path, help="a folder of demonstration episode logs")
+    probe.add_argument("--steps", type=int, default=3000, help="MLP training steps")
+    probe.add_argument("--seed", type=int, default=0)
+    probe.set_defaults(handler=run_state_probe)
 
 
 def run_export(args: argparse.Namespace) -> int:
@@ -86,4 +93,22 @@ def run_open_loop(args: argparse.Namespace) -> int:
     print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
     print(f"{'rms error':<18}" + "".join(f"{v:>9.3f}" for v in fit.rms_error))
     print(f"{'expert mean |a|':<18}" + "".join(f"{v:>9.3f}" for v in fit.mean_abs_action))
+    return 0
+
+
+def run_state_probe(args: argparse.Namespace) -> int:
+    from console.open_loop import ACTION_NAMES
+    from console.state_probe import state_probe
+    from graft_core.episode_log import load_episodes
+
+    records, errors = load_episodes(args.demos)
+    for error in errors:
+        print(f"skipped: {error}")
+    try:
+        result = state_probe([r for r in records if r.is_demonstration], steps=args.steps, seed=args.seed)
+    except ValueError as err:
+        raise SystemExit(f"graft state-probe: {args.demos}: {err}") from None
+    print(f"{args.demos}: state-only MLP, {result.train_windows} windows to train, {result.held_out_windows} held out")
+    print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
+    print(f"{'held-out rms':<18}" + "".join(f"{v:>9.3f}" for v in result.rms_error))
     return 0
