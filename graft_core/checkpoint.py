@@ -150,9 +150,15 @@ def read_checkpoint(directory: str | Path, kind: str | None = None) -> tuple[dic
     return state, model_cfg, config
 
 
+# Tensors a checkpoint may lack: checkpoints written before the state standardiser existed keep the
+# module's identity statistics (mean 0, std 1), which is exactly how those weights were trained.
+OPTIONAL_SUFFIXES = ("state_norm.mean", "state_norm.std")
+
+
 def load_state_checked(module: nn.Module, state: dict[str, Tensor], path: str | Path) -> None:
     """Load `state` into `module` (cast to its dtype), listing missing, unexpected and mis-shaped tensors."""
     own = module.state_dict()
+    state = {**{k: v for k, v in own.items() if k.endswith(OPTIONAL_SUFFIXES)}, **state}
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     mismatched = [

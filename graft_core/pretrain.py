@@ -78,6 +78,9 @@ class PretrainConfig:
     # Clone the expert's noiseless action at each state (EpisodeRecord.expert_actions, DART) instead of
     # the executed noisy one; every demonstration must then carry those labels.
     expert_labels: bool = False
+    # Standardise the state with statistics fitted to the demonstrations (graft_core.model.state_norm);
+    # off, the experts read the raw state (identity statistics), as the shipped prior was trained.
+    fit_state_norm: bool = False
     checkpoint_every: int = 250  # steps between resumable checkpoints (a few minutes of work)
     keep_checkpoints: int = 2  # older checkpoints are deleted
     # bf16 autocast for the prefix, most of the compute (15-20 % faster on a CPU with bf16 matrix units);
@@ -251,8 +254,9 @@ def pretrain(
     optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)  # batches, augmentation, noise, anchor dropout
 
-    for head in (prior.flow_head, prior.consistency_head):
-        head.expert.state_norm.fit(dataset.states)  # (W, 8): a resumed run loads the same values
+    if cfg.fit_state_norm:
+        for head in (prior.flow_head, prior.consistency_head):
+            head.expert.state_norm.fit(dataset.states)  # (W, 8): a resumed run loads the same values
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)
     if existing:

@@ -53,6 +53,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps between checkpoints"
     )
     parser.add_argument(
+        "--state-norm",
+        choices=("none", "fit"),
+        default="none",
+        help="feed the experts the raw state, or standardise it with statistics fitted to the demos",
+    )
+    parser.add_argument(
         "--keep-checkpoints", type=int, default=defaults.keep_checkpoints, help="resumable checkpoints kept"
     )
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
@@ -143,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         keep_checkpoints=args.keep_checkpoints,
         expert_labels=args.labels == "expert",
+        fit_state_norm=args.state_norm == "fit",
         seed=args.seed,
     )
     meta = {

@@ -160,3 +160,17 @@ def test_method_configs_keep_the_priors_widths(tmp_path):
     save_prior(tmp_path / "prior", PriorModel(wide))
     policy = policy_from_prior(tmp_path / "prior", "rl-fm")
     assert policy.cfg.expert.width == 48 and policy.cfg.prefix == cfg.prefix
+
+
+def test_state_statistics_travel_and_older_checkpoints_load_with_identity(prior, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    prior.consistency_head.expert.state_norm.fit(torch.randn(50, 8) * 0.05 + 0.4)
+    save_prior(tmp_path / "fitted", prior)
+    fitted = policy_from_prior(tmp_path / "fitted", "rl-cp").head.expert.state_norm
+    assert torch.equal(fitted.std, prior.consistency_head.expert.state_norm.std)
+
+    weights = tmp_path / "fitted" / WEIGHTS_FILE  # the same prior as written before standardisation existed
+    save_file({k: v for k, v in load_file(weights).items() if ".state_norm." not in k}, weights)
+    older = policy_from_prior(tmp_path / "fitted", "rl-cp").head.expert.state_norm
+    assert torch.equal(older.mean, torch.zeros(8)) and torch.equal(older.std, torch.ones(8))

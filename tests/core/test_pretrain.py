@@ -99,7 +99,9 @@ def test_resume_refuses_different_settings(model_cfg, tmp_path):
 def test_pretraining_fits_the_state_statistics_of_its_demonstrations(model_cfg, tmp_path):
     records = _records(model_cfg)
     states = demo_dataset(records, model_cfg.prefix, horizon=10).states  # (W, 8)
-    result = pretrain(records, model_cfg, _cfg(steps=1), tmp_path)
+    unfitted = pretrain(records, model_cfg, _cfg(steps=1), tmp_path / "raw").prior.consistency_head.expert
+    assert torch.equal(unfitted.state_norm.std, torch.ones(8))  # the default: the raw state
+    result = pretrain(records, model_cfg, _cfg(steps=1, fit_state_norm=True), tmp_path)
     for head in (result.prior.flow_head, result.prior.consistency_head):
         assert torch.allclose(head.expert.state_norm.mean, states.mean(0))
     policy = policy_from_prior(result.prior_dir, "rl-cp")  # the statistics travel with the prior

@@ -21,12 +21,12 @@ def test_shipped_prior_is_small_enough_and_says_how_it_was_made():
     assert meta["command"].startswith("graft pretrain") and "--seed" in meta["command"]
 
 
-def test_shipped_prior_standardises_the_state_with_fitted_statistics():
+def test_shipped_prior_reads_the_raw_state():
+    # Trained before the state standardiser existed: it loads with identity statistics, as trained.
     prior = load_prior()
     for head in (prior.flow_head, prior.consistency_head):
-        norm = head.expert.state_norm
-        assert not torch.equal(norm.std, torch.ones_like(norm.std))  # fitted to the demonstrations
-        assert 0.3 < float(norm.mean[0]) < 0.6  # the TCP's x over the bench, in metres
+        assert torch.equal(head.expert.state_norm.mean, torch.zeros(8))
+        assert torch.equal(head.expert.state_norm.std, torch.ones(8))
 
 
 @pytest.mark.parametrize("method", sorted(METHODS))
