@@ -30,6 +30,7 @@ from graft_core.model.anchors import ViewAnchors
 from graft_core.model.heads import ConsistencyHead, FlowMatchingHead
 from graft_core.model.policy import GraftPolicy
 from graft_core.model.prefix import TinyVLMPrefix
+from graft_core.model.state_norm import with_optional_defaults
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -150,15 +151,10 @@ def read_checkpoint(directory: str | Path, kind: str | None = None) -> tuple[dic
     return state, model_cfg, config
 
 
-# Tensors a checkpoint may lack: checkpoints written before the state standardiser existed keep the
-# module's identity statistics (mean 0, std 1), which is exactly how those weights were trained.
-OPTIONAL_SUFFIXES = ("state_norm.mean", "state_norm.std")
-
-
 def load_state_checked(module: nn.Module, state: dict[str, Tensor], path: str | Path) -> None:
     """Load `state` into `module` (cast to its dtype), listing missing, unexpected and mis-shaped tensors."""
     own = module.state_dict()
-    state = {**{k: v for k, v in own.items() if k.endswith(OPTIONAL_SUFFIXES)}, **state}
+    state = with_optional_defaults(state, own)  # older checkpoints: identity state statistics
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     mismatched = [

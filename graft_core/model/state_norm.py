@@ -15,6 +15,14 @@ import torch
 from torch import Tensor, nn
 
 MIN_STD = 0.01  # floor of the fitted standard deviation, in the state's units
+# State-dict names a checkpoint may lack: one written before the standardiser existed keeps the
+# module's identity statistics (mean 0, std 1), which is exactly how its weights were trained.
+OPTIONAL_SUFFIXES = ("state_norm.mean", "state_norm.std")
+
+
+def with_optional_defaults(state: dict[str, Tensor], own: dict[str, Tensor]) -> dict[str, Tensor]:
+    """`state` with the module's own values for the optional tensors it lacks."""
+    return {**{k: v for k, v in own.items() if k.endswith(OPTIONAL_SUFFIXES)}, **state}
 
 
 class StateNormalizer(nn.Module):
@@ -28,9 +36,6 @@ class StateNormalizer(nn.Module):
         """states (N, state_dim) float -> mean and floored standard deviation per dimension."""
         self.mean.copy_(states.mean(0))
         self.std.copy_(states.std(0, unbiased=False).clamp_min(min_std))
-
-    def copy_from(self, other: StateNormalizer) -> None:
-        self.load_state_dict(other.state_dict())
 
     def forward(self, state: Tensor) -> Tensor:
         """state (B, state_dim) -> the standardised state (B, state_dim)."""

@@ -143,3 +143,13 @@ def test_the_expert_reads_the_standardised_state():
     policy.head.expert.state_norm.mean += 0.5  # another fit changes what the expert sees
     after = policy.infer(obs, torch.Generator().manual_seed(0)).actions
     assert not torch.allclose(before, after)
+
+
+def test_trainable_weights_from_before_state_standardisation_still_load():
+    policy = GraftPolicy(tiny_run_config("graft").model)
+    older = {k: v for k, v in policy.trainable_state_dict().items() if ".state_norm." not in k}
+    policy.head.expert.state_norm.std.fill_(2.0)
+    policy.load_trainable_state_dict(older)  # the learner checkpoint of a run made before it existed
+    assert torch.equal(policy.head.expert.state_norm.std, torch.full((8,), 2.0))  # left as the model has it
+    with pytest.raises(ValueError, match="missing"):
+        policy.load_trainable_state_dict({k: v for k, v in older.items() if "action_out" not in k})
