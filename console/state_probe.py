@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from graft_core.model.state_norm import StateNormalizer
 from graft_core.replay.windows import episode_windows
 from graft_core.types import EpisodeRecord
 
@@ -44,7 +45,8 @@ def state_probe(
     y = torch.from_numpy(np.asarray(chunks, dtype=np.float32))  # (W, H, A)
     test_mask = torch.tensor(is_test)
     train, test = torch.nonzero(~test_mask).squeeze(1), torch.nonzero(test_mask).squeeze(1)
-    mean, std = x[train].mean(0), x[train].std(0).clamp_min(0.01)
+    normalize = StateNormalizer(x.shape[1])
+    normalize.fit(x[train])  # the prior's own standardisation, on the training windows only
     torch.manual_seed(seed)
     net = nn.Sequential(
         nn.Linear(x.shape[1], 256), nn.SiLU(), nn.Linear(256, 256), nn.SiLU(), nn.Linear(256, y[0].numel())
@@ -52,10 +54,10 @@ def state_probe(
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
     for _ in range(steps):
         batch = train[torch.randint(0, len(train), (64,), generator=generator)]
-        loss = (net((x[batch] - mean) / std) - y[batch].flatten(1)).pow(2).mean()
+        loss = (net(normalize(x[batch])) - y[batch].flatten(1)).pow(2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
     with torch.no_grad():
-        error = net((x[test] - mean) / std).view_as(y[test]) - y[test]  # (W_test, H, A)
+        error = net(normalize(x[test])).view_as(y[test]) - y[test]  # (W_test, H, A)
     return StateProbeResult(len(train), len(test), error.pow(2).mean((0, 1)).sqrt().numpy())

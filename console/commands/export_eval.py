@@ -84,20 +84,26 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_per_action_dim(rows: dict[str, object]) -> None:
+    """A header of the action dimensions, then one row per (label, (A,) values)."""
+    from console.open_loop import ACTION_NAMES
+
+    print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
+    for label, values in rows.items():
+        print(f"{label:<18}" + "".join(f"{v:>9.3f}" for v in values))
+
+
 def run_open_loop(args: argparse.Namespace) -> int:
-    from console.open_loop import ACTION_NAMES, open_loop_fit
+    from console.open_loop import open_loop_fit
 
     fit = open_loop_fit(_policy(args), args.task, args.episodes, args.seed, args.randomize_range)
     mm = 1000 * args.randomize_range
     print(f"{args.task}: {fit.queries} chunks along {fit.episodes} expert episodes (objects within +-{mm:g} mm)")
-    print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
-    print(f"{'rms error':<18}" + "".join(f"{v:>9.3f}" for v in fit.rms_error))
-    print(f"{'expert mean |a|':<18}" + "".join(f"{v:>9.3f}" for v in fit.mean_abs_action))
+    _print_per_action_dim({"rms error": fit.rms_error, "expert mean |a|": fit.mean_abs_action})
     return 0
 
 
 def run_state_probe(args: argparse.Namespace) -> int:
-    from console.open_loop import ACTION_NAMES
     from console.state_probe import state_probe
     from graft_core.episode_log import load_episodes
 
@@ -109,6 +115,5 @@ def run_state_probe(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise SystemExit(f"graft state-probe: {args.demos}: {err}") from None
     print(f"{args.demos}: state-only MLP, {result.train_windows} windows to train, {result.held_out_windows} held out")
-    print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
-    print(f"{'held-out rms':<18}" + "".join(f"{v:>9.3f}" for v in result.rms_error))
+    _print_per_action_dim({"held-out rms": result.rms_error})
     return 0

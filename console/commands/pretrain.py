@@ -74,6 +74,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
+def resolve_tasks(tasks: list[str] | None) -> list[str]:
+    """The sim tasks named on the command line (default: every task); unknown names exit with a message."""
+    import sim
+
+    tasks = tasks or sorted(sim.TASKS)
+    unknown = sorted(set(tasks) - set(sim.TASKS))
+    if unknown:
+        raise SystemExit(f"unknown tasks {unknown}; expected some of {sorted(sim.TASKS)}")
+    return tasks
+
+
 def command_line(args: argparse.Namespace, positional: tuple[str, ...] = ()) -> str:
     """The command as it would be typed, with every option spelled out (stored in the prior's meta)."""
     parts = ["graft", getattr(args, "command", None) or "pretrain", *(str(getattr(args, n)) for n in positional)]
@@ -128,15 +139,11 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    import sim
     from graft_core.checkpoint import read_config, save_prior
     from graft_core.config import ModelConfig
     from graft_core.pretrain import pretrain
 
-    tasks = args.tasks or sorted(sim.TASKS)
-    unknown = sorted(set(tasks) - set(sim.TASKS))
-    if unknown:
-        raise SystemExit(f"unknown tasks {unknown}; expected some of {sorted(sim.TASKS)}")
+    tasks = resolve_tasks(args.tasks)
     model_cfg = ModelConfig()
     demos_dir = args.demos or args.out / "demos"
     records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)

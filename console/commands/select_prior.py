@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from console.commands.pretrain import command_line
+from console.commands.pretrain import command_line, resolve_tasks
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -23,13 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    import sim
     from console.prior_selection import export_selected, select_checkpoint
 
-    tasks = args.tasks or sorted(sim.TASKS)
-    unknown = sorted(set(tasks) - set(sim.TASKS))
-    if unknown:
-        raise SystemExit(f"unknown tasks {unknown}; expected some of {sorted(sim.TASKS)}")
+    tasks = resolve_tasks(args.tasks)
     if args.episodes < 1:
         raise SystemExit("--episodes must be at least 1")
     print(f"{'checkpoint':<16}{'step':>6}  " + "  ".join(f"{t[:12]:>12}" for t in sorted(tasks)) + "   total")
