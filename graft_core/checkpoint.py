@@ -30,12 +30,13 @@ from graft_core.model.anchors import ViewAnchors
 from graft_core.model.heads import ConsistencyHead, FlowMatchingHead
 from graft_core.model.policy import GraftPolicy
 from graft_core.model.prefix import TinyVLMPrefix
-from graft_core.model.state_norm import with_optional_defaults
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 FORMAT_NAME = "graft.checkpoint"
-FORMAT_VERSION = 1
+# 2: the action expert adds the state and time embeddings to its action tokens; a version-1 model's
+# weights were trained without that, so they would load but act differently.
+FORMAT_VERSION = 2
 PRIOR_KIND = "prior"
 DEFAULT_PRIOR_DIR = Path(__file__).resolve().parent / "assets" / "prior"
 
@@ -126,6 +127,12 @@ def read_config(directory: str | Path) -> dict:
         raise CheckpointError(path, f"unreadable checkpoint config ({err})") from err
     if not isinstance(config, dict) or config.get("format") != FORMAT_NAME:
         raise CheckpointError(path, f"not a {FORMAT_NAME} config")
+    if config.get("version") == 1:
+        raise CheckpointError(
+            path,
+            "checkpoint version 1 was trained with an older action expert (state and time not added to "
+            "the action tokens); retrain it, or use the code it was made with",
+        )
     if config.get("version") != FORMAT_VERSION:
         raise CheckpointError(path, f"unsupported checkpoint version {config.get('version')!r}")
     return config
@@ -154,7 +161,6 @@ def read_checkpoint(directory: str | Path, kind: str | None = None) -> tuple[dic
 def load_state_checked(module: nn.Module, state: dict[str, Tensor], path: str | Path) -> None:
     """Load `state` into `module` (cast to its dtype), listing missing, unexpected and mis-shaped tensors."""
     own = module.state_dict()
-    state = with_optional_defaults(state, own)  # older checkpoints: identity state statistics
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     mismatched = [

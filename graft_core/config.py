@@ -64,6 +64,9 @@ class ExpertConfig:
     horizon: int = 10  # H
     action_dim: int = 7  # A
     state_dim: int = 8
+    # Add the state and time embeddings to every action token too (off: only as their own tokens, as
+    # pi0 offers the state; `graft bench fit` compares the two).
+    fuse_conditioning: bool = True
     flow_steps: int = 10  # K Euler steps of the flow-matching head
     # Consistency head (Karras/EDM parameterisation, improved consistency training).
     sigma_min: float = 0.002

@@ -71,7 +71,9 @@ class PretrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     lambda_flow: float = 1.0  # flow-matching loss of the flow head
-    lambda_consistency: float = 1.0  # consistency-training loss of the consistency head
+    # Consistency training shares the consistency head's expert with the BC term and, weighted 1, its
+    # large gradients (norm ~12 against ~0.3) slowed the BC fit about fourfold (docs/pretraining.md).
+    lambda_consistency: float = 0.01  # consistency-training loss of the consistency head
     lambda_bc: float = 1.0  # MSE of the one-step consistency sample to the demonstrated chunk
     anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
     shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
@@ -144,6 +146,32 @@ def bc_losses(
     loss = cfg.lambda_flow * flow + cfg.lambda_consistency * consistency + cfg.lambda_bc * bc
     info = {"loss": float(loss.detach()), "bc": float(bc.detach()), **flow_info, **cm_info}
     return loss, info
+
+
+def train_step(
+    prior: PriorModel,
+    optimizer: torch.optim.Optimizer,
+    dataset: DemoDataset,
+    step: int,
+    cfg: PretrainConfig,
+    generator: torch.Generator,
+) -> dict[str, float]:
+    """One optimizer step on a random batch of `dataset` (learning rate of `step`); returns its losses."""
+    for group in optimizer.param_groups:
+        group["lr"] = learning_rate(step, cfg)
+    windows = torch.randint(0, dataset.num_windows, (cfg.batch_size,), generator=generator)  # (B,)
+    obs, chunks = dataset.batch(windows)
+    obs = augment(obs, cfg.shift_pixels, generator)
+    use_anchors = bool(torch.rand((), generator=generator) < cfg.anchor_prob)
+    loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}: {info}")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(prior.parameters(), cfg.grad_clip))
+    info["lr"] = optimizer.param_groups[0]["lr"]
+    optimizer.step()
+    return info
 
 
 def learning_rate(step: int, cfg: PretrainConfig) -> float:
@@ -265,20 +293,7 @@ def pretrain(
 
     losses: list[float] = []
     while step < cfg.steps:
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate(step, cfg)
-        windows = torch.randint(0, dataset.num_windows, (cfg.batch_size,), generator=generator)  # (B,)
-        obs, chunks = dataset.batch(windows)
-        obs = augment(obs, cfg.shift_pixels, generator)
-        use_anchors = bool(torch.rand((), generator=generator) < cfg.anchor_prob)
-        loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}: {info}")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(prior.parameters(), cfg.grad_clip))
-        info["lr"] = optimizer.param_groups[0]["lr"]
-        optimizer.step()
+        info = train_step(prior, optimizer, dataset, step, cfg, generator)
         step += 1
         losses.append(info["loss"])
         last_loss = info["loss"]

@@ -1,5 +1,9 @@
 """The action expert: suffix tokens [state, anchors, time, noisy chunk] attending to the prefix K/V.
 
+The state and time embeddings are also added to every action token (pi0 fuses time into its action
+tokens): as separate tokens alone, they are two keys among ~170 that attention must first learn to
+find, and behaviour cloning fitted about three times more slowly (`graft bench fit`).
+
 As in pi0, expert layer l attends to the keys and values of prefix layer l concatenated with its own,
 so the prefix runs once per observation and its K/V can be cached. Attention inside the suffix is full.
 
@@ -88,10 +92,14 @@ class ActionExpert(nn.Module):
         b = state.shape[0]
         cfg = self.cfg
         time_token = self.time_in(sinusoidal_embedding(time, cfg.width))[:, None]  # (B, 1, d_e)
-        parts = [self.state_in(self.state_norm(state))[:, None]]  # (B, 1, d_e)
+        state_token = self.state_in(self.state_norm(state))[:, None]  # (B, 1, d_e)
+        parts = [state_token]
         if anchor_tokens is not None:
             parts.append(anchor_tokens)
-        parts += [time_token, self.action_in(noisy_actions) + self.action_pos]  # (B, H, d_e)
+        action_tokens = self.action_in(noisy_actions) + self.action_pos  # (B, H, d_e)
+        if cfg.fuse_conditioning:
+            action_tokens = action_tokens + state_token + time_token
+        parts += [time_token, action_tokens]
         x = torch.cat(parts, dim=1)  # (B, S, d_e)
         suffix_mask = torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device)
         key_mask = torch.cat([prefix.pad_mask, suffix_mask], dim=1)  # (B, T + S)

@@ -17,7 +17,6 @@ from graft_core.model.action_expert import ActionExpert
 from graft_core.model.anchors import AnchorOutput, ViewAnchors
 from graft_core.model.heads import ActionHead, make_head
 from graft_core.model.prefix import PrefixEncoder, TinyVLMPrefix
-from graft_core.model.state_norm import with_optional_defaults
 from graft_core.types import ObsBatch, PrefixOutput
 
 
@@ -102,7 +101,6 @@ class GraftPolicy(nn.Module):
 
     def load_trainable_state_dict(self, state: dict[str, Tensor]) -> None:
         own_state = {k: v for k, v in self.state_dict().items() if not k.startswith("prefix.")}
-        state = with_optional_defaults(state, own_state)  # weights saved before state standardisation
         own = set(own_state)
         if set(state) != own:
             missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)

@@ -15,14 +15,6 @@ import torch
 from torch import Tensor, nn
 
 MIN_STD = 0.01  # floor of the fitted standard deviation, in the state's units
-# State-dict names a checkpoint may lack: one written before the standardiser existed keeps the
-# module's identity statistics (mean 0, std 1), which is exactly how its weights were trained.
-OPTIONAL_SUFFIXES = ("state_norm.mean", "state_norm.std")
-
-
-def with_optional_defaults(state: dict[str, Tensor], own: dict[str, Tensor]) -> dict[str, Tensor]:
-    """`state` with the module's own values for the optional tensors it lacks."""
-    return {**{k: v for k, v in own.items() if k.endswith(OPTIONAL_SUFFIXES)}, **state}
 
 
 class StateNormalizer(nn.Module):

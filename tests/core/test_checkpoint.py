@@ -162,15 +162,20 @@ def test_method_configs_keep_the_priors_widths(tmp_path):
     assert policy.cfg.expert.width == 48 and policy.cfg.prefix == cfg.prefix
 
 
-def test_state_statistics_travel_and_older_checkpoints_load_with_identity(prior, tmp_path):
-    from safetensors.torch import load_file, save_file
-
+def test_state_statistics_travel_with_the_prior(prior, tmp_path):
     prior.consistency_head.expert.state_norm.fit(torch.randn(50, 8) * 0.05 + 0.4)
     save_prior(tmp_path / "fitted", prior)
     fitted = policy_from_prior(tmp_path / "fitted", "rl-cp").head.expert.state_norm
     assert torch.equal(fitted.std, prior.consistency_head.expert.state_norm.std)
 
-    weights = tmp_path / "fitted" / WEIGHTS_FILE  # the same prior as written before standardisation existed
-    save_file({k: v for k, v in load_file(weights).items() if ".state_norm." not in k}, weights)
-    older = policy_from_prior(tmp_path / "fitted", "rl-cp").head.expert.state_norm
-    assert torch.equal(older.mean, torch.zeros(8)) and torch.equal(older.std, torch.ones(8))
+
+def test_a_version_1_checkpoint_is_refused_with_the_reason(prior, tmp_path):
+    # Version 1 models did not add state and time to the action tokens: the weights would load and
+    # act differently, so they are refused instead.
+    save_prior(tmp_path / "old", prior)
+    path = tmp_path / "old" / CONFIG_FILE
+    config = json.loads(path.read_text())
+    path.write_text(json.dumps({**config, "version": 1}))
+    with pytest.raises(CheckpointError, match="version 1.*retrain") as err:
+        load_prior(tmp_path / "old")
+    assert str(path) in str(err.value)

@@ -145,11 +145,28 @@ def test_the_expert_reads_the_standardised_state():
     assert not torch.allclose(before, after)
 
 
-def test_trainable_weights_from_before_state_standardisation_still_load():
+def test_trainable_weights_without_the_state_statistics_are_refused():
     policy = GraftPolicy(tiny_run_config("graft").model)
     older = {k: v for k, v in policy.trainable_state_dict().items() if ".state_norm." not in k}
-    policy.head.expert.state_norm.std.fill_(2.0)
-    policy.load_trainable_state_dict(older)  # the learner checkpoint of a run made before it existed
-    assert torch.equal(policy.head.expert.state_norm.std, torch.full((8,), 2.0))  # left as the model has it
     with pytest.raises(ValueError, match="missing"):
-        policy.load_trainable_state_dict({k: v for k, v in older.items() if "action_out" not in k})
+        policy.load_trainable_state_dict(older)
+
+
+def test_state_and_time_reach_every_action_token_without_attention():
+    # With every expert layer's attention output zeroed, the action tokens still see state and time:
+    # they are added to each action token, not only offered as tokens to attend to.
+    cfg = tiny_run_config("rl-cp").model
+    policy = GraftPolicy(cfg).eval()
+    expert = policy.head.expert
+    with torch.no_grad():
+        for layer in expert.layers:
+            layer.out.weight.zero_()
+    prefix = policy.encode(_obs(tiny_run_config("rl-cp"), n=2))
+    chunk = torch.zeros(2, cfg.expert.horizon, cfg.expert.action_dim)
+    state = torch.zeros(2, 8)
+    time = torch.zeros(2)
+    base, _ = expert(prefix, state, None, chunk, time)
+    moved_state, _ = expert(prefix, state + 1.0, None, chunk, time)
+    moved_time, _ = expert(prefix, state, None, chunk, time + 1.0)
+    assert not torch.allclose(base, moved_state)
+    assert not torch.allclose(base, moved_time)

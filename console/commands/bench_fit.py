@@ -1,0 +1,36 @@
+"""`graft bench fit`: how fast pretraining variants fit demonstrations (held-out one-step BC error)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("demos", type=Path, help="a folder of demonstration logs (e.g. runs/prior/demos/<task>)")
+    parser.add_argument("--held-out", type=int, default=5, help="last episodes (by name) scored, not trained on")
+    parser.add_argument("--steps", type=int, default=400, help="pretraining steps per variant")
+    parser.add_argument("--eval-every", type=int, default=100, help="steps between held-out scores")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from graft_core.bench.fit_bench import format_fit_table, run_fit_benchmark
+    from graft_core.episode_log import load_episodes
+
+    records, errors = load_episodes(args.demos)
+    for error in errors:
+        print(f"skipped: {error}")
+    demos = [r for r in records if r.is_demonstration]
+    if len(demos) <= args.held_out or args.held_out < 1:
+        raise SystemExit(f"graft bench fit: {args.demos}: {len(demos)} demonstrations, need more than --held-out")
+    train, held = demos[: -args.held_out], demos[-args.held_out :]
+    print(f"{args.demos}: {len(train)} episodes to train, {len(held)} held out; {args.steps} steps per variant")
+    rows = run_fit_benchmark(train, held, args.steps, args.eval_every, seed=args.seed)
+    print(format_fit_table(rows))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(rows, indent=2))
+    return 0

@@ -1,0 +1,121 @@
+"""How fast pretraining fits the demonstrations: held-out error of the one-step consistency sample.
+
+Each variant trains a fresh prior from the same seed on the same training episodes with the
+pretraining step (`graft_core.pretrain.train_step`) and, every `eval_every` steps, scores the
+consistency head's one-step sample (what rl-cp executes) against the demonstrated chunks of the
+held-out episodes: mean squared error over the chunk, and RMS error of x, y, z and the gripper.
+The variants are what decided the pretraining recipe: state and time added to every action token or
+only as their own tokens, and the weight of consistency training against the behaviour-cloning term.
+Dimension legend: W held-out windows, H horizon, A action dim.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from graft_core.checkpoint import PriorModel, prior_config
+from graft_core.config import ModelConfig
+from graft_core.demos import DemoDataset, demo_dataset
+from graft_core.pretrain import PretrainConfig, train_step
+from graft_core.types import EpisodeRecord
+
+REPORTED_DIMS = {"x": 0, "y": 1, "z": 2, "gripper": 6}
+
+
+@dataclass(frozen=True)
+class FitVariant:
+    name: str
+    fuse_conditioning: bool
+    lambda_consistency: float
+    lambda_flow: float = 1.0
+
+
+VARIANTS = (
+    FitVariant("state/time as tokens only, CT weight 1", fuse_conditioning=False, lambda_consistency=1.0),
+    FitVariant("state/time added to action tokens, CT weight 1", fuse_conditioning=True, lambda_consistency=1.0),
+    FitVariant("state/time added to action tokens, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01),
+    FitVariant("state/time added, BC term only", fuse_conditioning=True, lambda_consistency=0.0, lambda_flow=0.0),
+)
+
+
+def held_out_error(prior: PriorModel, held: DemoDataset, windows: torch.Tensor) -> dict[str, float]:
+    """MSE and per-dimension RMS of the one-step consistency sample on held-out `windows` (W,)."""
+    prior.eval()
+    with torch.no_grad():
+        obs, chunks = held.batch(windows)
+        sample = prior.consistency_head.sample(prior.prefix(obs), obs.state, None, torch.Generator().manual_seed(0))
+        error = (sample.raw - chunks).pow(2)  # (W, H, A)
+    prior.train()
+    rms = error.mean((0, 1)).sqrt()  # (A,)
+    return {"mse": float(error.mean()), **{k: float(rms[i]) for k, i in REPORTED_DIMS.items()}}
+
+
+def run_fit_benchmark(
+    train_records: Sequence[EpisodeRecord],
+    held_records: Sequence[EpisodeRecord],
+    steps: int,
+    eval_every: int,
+    variants: Sequence[FitVariant] = VARIANTS,
+    max_eval_windows: int = 256,
+    seed: int = 0,
+    num_threads: int = 2,
+    model_cfg: ModelConfig | None = None,
+) -> list[dict]:
+    """One row per (variant, evaluation step): held-out errors, train BC term, seconds per step."""
+    torch.set_num_threads(num_threads)
+    base_model = prior_config(model_cfg or ModelConfig())
+    train = demo_dataset(train_records, base_model.prefix, base_model.expert.horizon)
+    held = demo_dataset(held_records, base_model.prefix, base_model.expert.horizon)
+    order = torch.randperm(held.num_windows, generator=torch.Generator().manual_seed(seed + 1))
+    windows = order[:max_eval_windows]
+    rows = []
+    for variant in variants:
+        variant_cfg = dataclasses.replace(
+            base_model, expert=dataclasses.replace(base_model.expert, fuse_conditioning=variant.fuse_conditioning)
+        )
+        cfg = PretrainConfig(
+            steps=steps,
+            warmup_steps=max(1, steps // 5),
+            lambda_consistency=variant.lambda_consistency,
+            lambda_flow=variant.lambda_flow,
+            seed=seed,
+            num_threads=num_threads,
+        )
+        torch.manual_seed(seed)
+        prior = PriorModel(variant_cfg)
+        prior.train()
+        for head in (prior.flow_head, prior.consistency_head):
+            head.expert.state_norm.fit(train.states)
+        optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        generator = torch.Generator().manual_seed(seed)
+        started, bc = time.perf_counter(), []
+        for step in range(steps):
+            bc.append(train_step(prior, optimizer, train, step, cfg, generator)["bc"])
+            if (step + 1) % eval_every == 0 or step + 1 == steps:
+                seconds = (time.perf_counter() - started) / (step + 1)
+                recent = bc[-eval_every:]
+                rows.append(
+                    {
+                        "variant": variant.name,
+                        "step": step + 1,
+                        "train_bc": sum(recent) / len(recent),
+                        **{f"held_{k}": v for k, v in held_out_error(prior, held, windows).items()},
+                        "s_per_step": seconds,
+                    }
+                )
+    return rows
+
+
+def format_fit_table(rows: Sequence[dict]) -> str:
+    header = "| variant | step | train BC | held-out MSE | x | y | z | gripper | s/step |\n" + "|---" * 9 + "|"
+    lines = [
+        f"| {r['variant']} | {r['step']} | {r['train_bc']:.4f} | {r['held_mse']:.4f} | {r['held_x']:.3f} | "
+        f"{r['held_y']:.3f} | {r['held_z']:.3f} | {r['held_gripper']:.3f} | {r['s_per_step']:.2f} |"
+        for r in rows
+    ]
+    return "\n".join([header, *lines])
