@@ -63,7 +63,7 @@ TRAIN_STATE_FILE = "train_state.pt"
 class PretrainConfig:
     """Behaviour-cloning pretraining of the prior."""
 
-    steps: int = 3000  # about 1.5 s each on two CPU cores at batch 32: 75-90 min (docs/pretraining.md)
+    steps: int = 4500  # about 0.5 s each on two idle CPU cores at batch 32: ~40 min (docs/pretraining.md)
     batch_size: int = 32
     lr: float = 3e-4  # peak AdamW learning rate
     warmup_steps: int = 200  # linear warm-up, then cosine decay to min_lr_ratio * lr
@@ -72,19 +72,20 @@ class PretrainConfig:
     grad_clip: float = 1.0
     lambda_flow: float = 1.0  # flow-matching loss of the flow head
     # Consistency training shares the consistency head's expert with the BC term and, weighted 1, its
-    # large gradients (norm ~12 against ~0.3) slowed the BC fit about fourfold (docs/pretraining.md).
+    # large gradients slowed the BC fit about threefold (`graft bench fit`, docs/pretraining.md).
     lambda_consistency: float = 0.01  # consistency-training loss of the consistency head
     lambda_bc: float = 1.0  # MSE of the one-step consistency sample to the demonstrated chunk
     anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
     shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
     # Clone the expert's noiseless action at each state (EpisodeRecord.expert_actions, DART) instead of
-    # the executed noisy one; every demonstration must then carry those labels.
+    # the executed noisy one; every demonstration must then carry those labels (`graft pretrain` turns
+    # it on: its scripted demonstrations do).
     expert_labels: bool = False
     # Standardise the state with statistics fitted to the demonstrations (graft_core.model.state_norm);
-    # off, the experts read the raw state (identity statistics), as the shipped prior was trained.
-    fit_state_norm: bool = False
-    checkpoint_every: int = 250  # steps between resumable checkpoints (a few minutes of work)
-    keep_checkpoints: int = 2  # older checkpoints are deleted
+    # off, the experts read the raw state (identity statistics).
+    fit_state_norm: bool = True
+    checkpoint_every: int = 1500  # steps between resumable checkpoints (~13 minutes of work)
+    keep_checkpoints: int = 3  # older checkpoints are deleted
     # bf16 autocast for the prefix, most of the compute (15-20 % faster on a CPU with bf16 matrix units);
     # anchors and heads run in float32: consistency training compares nearby outputs bf16 would blur.
     bf16_prefix: bool = True

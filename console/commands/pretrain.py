@@ -16,11 +16,11 @@ from pathlib import Path
 
 from graft_core.pretrain import PretrainConfig
 
-# Pretraining demonstrations randomise objects within +-10 mm; adaptation and evaluation use the
+# Pretraining demonstrations randomise objects within +-20 mm; adaptation and evaluation use the
 # paper's +-30 mm, so the prior has room to improve (docs/pretraining.md explains the choice).
-PRETRAIN_RANDOMIZE_RANGE = 0.01
-DEFAULT_DEMOS_PER_TASK = 40
-PRETRAIN_NOISE = 0.1  # relative noise on the expert's executed actions
+PRETRAIN_RANDOMIZE_RANGE = 0.02
+DEFAULT_DEMOS_PER_TASK = 100
+PRETRAIN_NOISE = 0.3  # relative noise on the expert's executed actions (the clone learns the clean ones)
 # Pretraining layouts start at seed 100_000 + 1000 * --seed, clear of the adaptation and evaluation seeds.
 DEMO_SEED_OFFSET = 100_000
 
@@ -43,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--labels",
         choices=("executed", "expert"),
-        default="executed",
+        default="expert",
         help="clone the executed (noisy) actions, or the expert's noiseless action at each state (DART)",
     )
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps")
@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--state-norm",
         choices=("none", "fit"),
-        default="none",
+        default="fit",
         help="feed the experts the raw state, or standardise it with statistics fitted to the demos",
     )
     parser.add_argument(

@@ -2,7 +2,7 @@
 
 The state and time embeddings are also added to every action token (pi0 fuses time into its action
 tokens): as separate tokens alone, they are two keys among ~170 that attention must first learn to
-find, and behaviour cloning fitted about three times more slowly (`graft bench fit`).
+find, and behaviour cloning fitted more slowly (`graft bench fit`).
 
 As in pi0, expert layer l attends to the keys and values of prefix layer l concatenated with its own,
 so the prefix runs once per observation and its K/V can be cached. Attention inside the suffix is full.

@@ -33,7 +33,14 @@ def _records(model_cfg, episodes=2, length=12):
 
 def _cfg(**overrides):
     base = PretrainConfig(
-        steps=20, batch_size=8, lr=1e-3, warmup_steps=2, checkpoint_every=5, bf16_prefix=False, num_threads=1
+        steps=20,
+        batch_size=8,
+        lr=1e-3,
+        warmup_steps=2,
+        checkpoint_every=5,
+        keep_checkpoints=2,
+        bf16_prefix=False,
+        num_threads=1,
     )
     return dataclasses.replace(base, **overrides)
 
@@ -99,9 +106,10 @@ def test_resume_refuses_different_settings(model_cfg, tmp_path):
 def test_pretraining_fits_the_state_statistics_of_its_demonstrations(model_cfg, tmp_path):
     records = _records(model_cfg)
     states = demo_dataset(records, model_cfg.prefix, horizon=10).states  # (W, 8)
-    unfitted = pretrain(records, model_cfg, _cfg(steps=1), tmp_path / "raw").prior.consistency_head.expert
-    assert torch.equal(unfitted.state_norm.std, torch.ones(8))  # the default: the raw state
-    result = pretrain(records, model_cfg, _cfg(steps=1, fit_state_norm=True), tmp_path)
+    raw = _cfg(steps=1, fit_state_norm=False)
+    unfitted = pretrain(records, model_cfg, raw, tmp_path / "raw").prior.consistency_head.expert
+    assert torch.equal(unfitted.state_norm.std, torch.ones(8))  # off: the raw state
+    result = pretrain(records, model_cfg, _cfg(steps=1), tmp_path)  # the default fits them
     for head in (result.prior.flow_head, result.prior.consistency_head):
         assert torch.allclose(head.expert.state_norm.mean, states.mean(0))
     policy = policy_from_prior(result.prior_dir, "rl-cp")  # the statistics travel with the prior

@@ -9,6 +9,7 @@ import torch
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, load_prior, policy_from_prior, read_config
 from graft_core.config import METHODS
 from graft_core.model.obs import batch_from_observations
+from graft_core.model.state_norm import MIN_STD
 from graft_core.synthetic import synthetic_episode
 
 MAX_MB = 25
@@ -21,12 +22,13 @@ def test_shipped_prior_is_small_enough_and_says_how_it_was_made():
     assert meta["command"].startswith("graft pretrain") and "--seed" in meta["command"]
 
 
-def test_shipped_prior_reads_the_raw_state():
-    # Trained before the state standardiser existed: it loads with identity statistics, as trained.
+def test_shipped_prior_standardises_the_state_with_fitted_statistics():
+    # `--state-norm fit`: both heads carry the statistics of the demonstration frames, not the identity.
     prior = load_prior()
-    for head in (prior.flow_head, prior.consistency_head):
-        assert torch.equal(head.expert.state_norm.mean, torch.zeros(8))
-        assert torch.equal(head.expert.state_norm.std, torch.ones(8))
+    flow, consistency = prior.flow_head.expert.state_norm, prior.consistency_head.expert.state_norm
+    assert torch.equal(flow.mean, consistency.mean) and torch.equal(flow.std, consistency.std)
+    assert not torch.equal(consistency.std, torch.ones(8))
+    assert (consistency.std >= MIN_STD).all() and (consistency.std[:3] > MIN_STD).all()  # the TCP moves
 
 
 @pytest.mark.parametrize("method", sorted(METHODS))

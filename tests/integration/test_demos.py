@@ -64,8 +64,8 @@ def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
     assert (
         config["meta"]["steps"] == 2
         and config["meta"]["final_loss"] > 0
-        and "--randomize-range 0.01 " in config["meta"]["command"]
-        and "--labels executed " in config["meta"]["command"]
+        and "--randomize-range 0.02 " in config["meta"]["command"]
+        and "--labels expert " in config["meta"]["command"]
     )
     assert config["meta"]["data"]["episodes_per_task"] == {TASK: 1}
     assert (tmp_path / "exported" / WEIGHTS_FILE).stat().st_size < 25e6
