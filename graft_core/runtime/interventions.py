@@ -101,32 +101,42 @@ class OverrideChannel:
 class SimulatedHuman:
     """Headless stand-in for the person: steps in only when autonomous recovery is unlikely.
 
-    `recoverable()` is the task's judgement; while it says False the scripted expert drives, and
-    once it says True again for `handback_after` consecutive steps, control returns to the policy.
+    `recoverable()` is the task's judgement. Once it has said False for `takeover_after` consecutive
+    steps the scripted expert drives (a person does not react to a one-step flicker either: in the
+    Petri dish, the dish base lifts off its seat for one or two steps in lifts that then succeed),
+    and once it says True again for `handback_after` consecutive steps, control returns to the policy.
     """
 
     def __init__(
-        self, recoverable: Callable[[], bool], expert_act: Callable[[dict], np.ndarray], handback_after: int = 5
+        self,
+        recoverable: Callable[[], bool],
+        expert_act: Callable[[dict], np.ndarray],
+        handback_after: int = 5,
+        takeover_after: int = 3,
     ):
-        self.recoverable, self.expert_act, self.handback_after = recoverable, expert_act, handback_after
+        if takeover_after < 1 or handback_after < 1:
+            raise ValueError(f"takeover_after and handback_after must be >= 1, got {takeover_after}, {handback_after}")
+        self.recoverable, self.expert_act = recoverable, expert_act
+        self.handback_after, self.takeover_after = handback_after, takeover_after
         self.driving = False
-        self._recovered_steps = 0
+        self._recovered_steps = self._trouble_steps = 0
         self.takeovers = 0
 
     def reset(self) -> None:
-        self.driving, self._recovered_steps = False, 0
+        self.driving, self._recovered_steps, self._trouble_steps = False, 0, 0
 
     def action(self, obs: dict) -> np.ndarray | None:
         ok = self.recoverable()
         if not self.driving:
-            if ok:
+            self._trouble_steps = 0 if ok else self._trouble_steps + 1
+            if self._trouble_steps < self.takeover_after:
                 return None
             self.driving, self._recovered_steps = True, 0
             self.takeovers += 1
         elif ok:
             self._recovered_steps += 1
             if self._recovered_steps >= self.handback_after:
-                self.driving = False
+                self.driving, self._trouble_steps = False, 0
                 return None
         else:
             self._recovered_steps = 0

@@ -33,7 +33,9 @@ def _runtime(tmp_path, with_human=True, ratio=1.0):
         )
     learner = Learner(learner_policy, buffers, cfg)
     env = ToyReachEnv(image_size=cfg.model.prefix.image_size)
-    human = SimulatedHuman(env.recoverable, env.expert_action, handback_after=1) if with_human else None
+    human = (
+        SimulatedHuman(env.recoverable, env.expert_action, handback_after=1, takeover_after=1) if with_human else None
+    )
     actor = ChunkActor(actor_policy, execute_steps=5)
     runtime = AdaptationRuntime(
         env,
@@ -93,3 +95,15 @@ def test_override_channel_allows_one_driver_and_validates_actions():
         check_action(np.zeros(6))
     with pytest.raises(ValueError, match=r"\[-1, 1\]"):
         check_action(np.full(7, 2.0))
+
+
+def test_simulated_human_ignores_a_short_flicker_and_steps_in_when_trouble_persists():
+    verdicts = iter([True, False, False, True, False, False, False, False, True, True])
+    expert = np.full(7, 0.5, dtype=np.float32)
+    human = SimulatedHuman(lambda: next(verdicts), lambda obs: expert, handback_after=2, takeover_after=3)
+    acted = [human.action({}) is not None for _ in range(10)]
+    # two unrecoverable steps pass; the third of a run of four brings the expert in until two good steps
+    assert acted == [False, False, False, False, False, False, True, True, True, False]
+    assert human.takeovers == 1
+    with pytest.raises(ValueError, match="takeover_after"):
+        SimulatedHuman(lambda: True, lambda obs: expert, takeover_after=0)
