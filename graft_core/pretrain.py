@@ -175,6 +175,21 @@ def train_step(
     return info
 
 
+def fresh_prior(
+    model_cfg: ModelConfig, cfg: PretrainConfig, dataset: DemoDataset
+) -> tuple[PriorModel, torch.optim.Optimizer, torch.Generator]:
+    """A newly initialised prior (seeded, in train mode, state statistics fitted to `dataset` when the
+    config asks), its AdamW optimizer, and the generator of batches, augmentation, noise and dropout."""
+    torch.manual_seed(cfg.seed)  # the initial weights
+    prior = PriorModel(model_cfg)
+    prior.train()
+    if cfg.fit_state_norm:
+        for head in (prior.flow_head, prior.consistency_head):
+            head.expert.state_norm.fit(dataset.states)  # (W, 8): a resumed run loads the same values
+    optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return prior, optimizer, torch.Generator().manual_seed(cfg.seed)
+
+
 def learning_rate(step: int, cfg: PretrainConfig) -> float:
     """Linear warm-up over warmup_steps, then cosine decay to min_lr_ratio * lr at cfg.steps."""
     if step < cfg.warmup_steps:
@@ -277,15 +292,7 @@ def pretrain(
     }
     run_meta = json.loads(json.dumps(run_meta))  # as it reads back from the JSON on resume
 
-    torch.manual_seed(cfg.seed)  # the initial weights
-    prior = PriorModel(model_cfg)
-    prior.train()
-    optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    generator = torch.Generator().manual_seed(cfg.seed)  # batches, augmentation, noise, anchor dropout
-
-    if cfg.fit_state_norm:
-        for head in (prior.flow_head, prior.consistency_head):
-            head.expert.state_norm.fit(dataset.states)  # (W, 8): a resumed run loads the same values
+    prior, optimizer, generator = fresh_prior(model_cfg, cfg, dataset)
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)
     if existing:

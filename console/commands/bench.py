@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
+from pathlib import Path
 
 # (name, module, help). Each module exposes `add_arguments(parser)` and `run(args) -> int`.
 BENCHMARKS = (
@@ -24,3 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         parser = bench_sub.add_parser(name, help=help_text, description=help_text)
         module.add_arguments(parser)
         parser.set_defaults(handler=module.run)
+
+
+def write_figures(path: Path | None, figures: object) -> None:
+    """Write a benchmark's figures as JSON to `path` (its folder created), when one was given."""
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(figures, indent=2))

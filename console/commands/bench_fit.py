@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from console.commands.bench import write_figures
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +31,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.demos}: {len(train)} episodes to train, {len(held)} held out; {args.steps} steps per variant")
     rows = run_fit_benchmark(train, held, args.steps, args.eval_every, seed=args.seed)
     print(format_fit_table(rows))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(rows, indent=2))
+    write_figures(args.out, rows)
     return 0

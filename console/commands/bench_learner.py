@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from console.commands.bench import write_figures
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,7 +24,5 @@ def run(args: argparse.Namespace) -> int:
 
     result = run_learner_benchmark(args.steps, args.batch_size, args.threads, args.seed, on_row)
     print(format_learner_table(result))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2))
+    write_figures(args.out, result)
     return 0

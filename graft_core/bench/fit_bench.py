@@ -21,7 +21,7 @@ import torch
 from graft_core.checkpoint import PriorModel, prior_config
 from graft_core.config import ModelConfig
 from graft_core.demos import DemoDataset, demo_dataset
-from graft_core.pretrain import PretrainConfig, train_step
+from graft_core.pretrain import PretrainConfig, fresh_prior, train_step
 from graft_core.types import EpisodeRecord
 
 REPORTED_DIMS = {"x": 0, "y": 1, "z": 2, "gripper": 6}
@@ -86,13 +86,7 @@ def run_fit_benchmark(
             seed=seed,
             num_threads=num_threads,
         )
-        torch.manual_seed(seed)
-        prior = PriorModel(variant_cfg)
-        prior.train()
-        for head in (prior.flow_head, prior.consistency_head):
-            head.expert.state_norm.fit(train.states)
-        optimizer = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        generator = torch.Generator().manual_seed(seed)
+        prior, optimizer, generator = fresh_prior(variant_cfg, cfg, train)  # state statistics fitted
         started, bc = time.perf_counter(), []
         for step in range(steps):
             bc.append(train_step(prior, optimizer, train, step, cfg, generator)["bc"])
