@@ -24,6 +24,7 @@ from console.evaluation import evaluate
 from console.run_factory import RunSpec
 from console.training import Budget, open_run, train, trained_policy
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, WEIGHTS_FILE
+from graft_core.config import method_config
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
 METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
@@ -72,6 +73,13 @@ def prior_fingerprint(prior_dir: Path) -> str:
     return digest[:16]
 
 
+def settings_fingerprint(method: str) -> str:
+    """16 hex digits over the method's learning settings (learner, replay, grounding, cache; not the seed):
+    a cell made under other settings is refused rather than mixed into the table."""
+    settings = {k: v for k, v in dataclasses.asdict(method_config(method)).items() if k not in ("model", "seed")}
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def portable_path(path: Path) -> str:
     """`path` relative to the working directory when it lies inside it, so committed run.json files name no
     machine's folders and a clone elsewhere resumes the same cells."""
@@ -90,13 +98,18 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
     done = run_dir / "cell.json"
-    prior = prior_fingerprint(cfg.prior_dir)
+    prior, settings = prior_fingerprint(cfg.prior_dir), settings_fingerprint(method)
     if done.exists():
         cell = json.loads(done.read_text())
         if cell.get("prior") != prior:
             raise RuntimeError(
                 f"{done} was made from prior {cell.get('prior')}, not the current {prior}: "
                 "give the new prior its own --out"
+            )
+        if cell.get("settings") != settings:
+            raise RuntimeError(
+                f"{done} was made under learner settings {cell.get('settings')}, not the current {settings}: "
+                "give the new settings their own --out"
             )
         return cell
     spec = RunSpec(
@@ -136,6 +149,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
         "prior": prior,
+        "settings": settings,
     }
     done.write_text(json.dumps(cell, indent=2))
     return cell

@@ -113,6 +113,7 @@ class ReplayConfig:
     gamma: float = 0.98  # discount per window, eq. (critic_target)
     min_online_windows: int = 100  # learning starts once online replay holds this many
     batch_size: int = 64  # half online, half demo
+    takeover_ends_attempt: bool = False  # True: a takeover is a worthless terminal state for the policy's windows
 
 
 @dataclass(frozen=True)
@@ -128,7 +129,8 @@ class LearnerConfig:
     actor_updates: int = 1
     lambda_bc: float = 0.5  # eq. (actor_objective)
     lambda_q: float = 1.0  # eq. (actor_objective)
-    lambda_gen: float = 1.0  # weight of the head's generative objective (consistency / flow matching)
+    lambda_gen: float = 0.0  # the head's generative objective (consistency / flow matching); 0: eq. (actor_objective)
+    q_warmup: int = 0  # iterations whose actor update is BC only, while the critics learn from the first data
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

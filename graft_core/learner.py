@@ -2,7 +2,8 @@
 
 Per iteration: one balanced batch (half online, half demo); prefix outputs for s and s' from the
 prefix source (the cache reuses them across iterations); two critic updates; a Polyak target update;
-one actor update (0.5 BC + 1 (-Q) + the head's generative objective); every G iterations an actor-only
+one actor update (eq. actor_objective: 0.5 BC + 1 (-Q), the Q term after `q_warmup` iterations; the head's
+generative objective only if `lambda_gen` > 0); every G iterations an actor-only
 grounding update on proposal-valid demo windows; every P iterations a published weight snapshot.
 Dimension legend: B batch, C critics, H horizon, A action dim, d prefix width.
 """
@@ -145,17 +146,20 @@ class Learner:
         return info
 
     def actor_update(self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor) -> dict[str, float]:
-        """Eq. (actor_objective) on the one-step (CP) or K-step (FM) sample, plus the head's own loss."""
+        """Eq. (actor_objective) on the one-step (CP) or K-step (FM) sample (plus the head's own loss if asked)."""
         lcfg = self.cfg.learner
         anchors = self.policy.condition(prefix_s)
         out = self.policy.act(prefix_s, state_s, anchors=anchors, generator=self.noise)
-        tokens = None if anchors is None else anchors.tokens
-        gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
+        gen_loss, gen_info = None, {}
+        if lcfg.lambda_gen > 0:  # not in eq. (actor_objective): an extra expert pass only when asked for
+            tokens = None if anchors is None else anchors.tokens
+            gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
         q_pi = self.critic(prefix_s.context, self._critic_state(state_s), out.actions)  # (C, B)
         self.critic.requires_grad_(True)
+        lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup else 0.0
         loss, info = losses.actor_loss(
-            out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lcfg.lambda_q, gen_loss, lcfg.lambda_gen
+            out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lambda_q, gen_loss, lcfg.lambda_gen
         )
         self._actor_step(loss)
         return {**info, **gen_info}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -25,7 +26,47 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--updates-per-step", type=float, default=None, help="learner updates per env step (pacing)")
     parser.add_argument("--no-human", action="store_true", help="no simulated human interventions")
     parser.add_argument("--learner-threads", type=int, default=1, help="torch threads of the learner thread")
+    parser.add_argument(
+        "--realtime-hz", type=float, default=None, help="hold the control loop to at most this rate (the bench: 80)"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="change one run setting, e.g. learner.lambda_q=0.1 or replay.takeover_ends_attempt=true (repeatable)",
+    )
     parser.set_defaults(handler=run)
+
+
+def parse_overrides(items: list[str]) -> dict[str, dict]:
+    """["learner.lambda_q=0.1", ...] -> {"learner": {"lambda_q": 0.1}}, checked against the run config."""
+    from console.run_factory import RunSpec, run_config_for
+
+    overrides: dict[str, dict] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        section, dot, key = name.partition(".")
+        if not sep or not dot or not section or not key:
+            raise SystemExit(f"graft train: --set wants SECTION.KEY=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        overrides.setdefault(section, {})[key] = value
+    try:
+        run_config_for(RunSpec(overrides=overrides))
+    except (AttributeError, TypeError) as err:
+        raise SystemExit(f"graft train: unknown setting in --set {items}: {err}") from None
+    defaults = run_config_for(RunSpec())
+    for section, values in overrides.items():
+        for key, got in values.items():
+            want = type(getattr(getattr(defaults, section), key))
+            if want is float and type(got) is int:
+                values[key] = float(got)
+            elif type(got) is not want:
+                raise SystemExit(f"graft train: --set {section}.{key} wants a {want.__name__}, got {got!r}")
+    return overrides
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
             "updates_per_env_step": args.updates_per_step,
             "learner_threads": args.learner_threads,
             "num_demos": args.num_demos,
+            "realtime_hz": args.realtime_hz,
+            "overrides": parse_overrides(args.set),
         }
         if args.demos is not None:
             spec_kwargs["demos_dir"] = str(args.demos)

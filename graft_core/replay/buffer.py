@@ -107,7 +107,7 @@ class ReplayBuffers:
         )
 
     def _windows(self, episode: EpisodeRecord) -> list[Window]:
-        return episode_windows(episode, self.config.horizon)
+        return episode_windows(episode, self.config.horizon, self.config.takeover_ends_attempt)
 
     def add_demonstration(self, episode: EpisodeRecord) -> int:
         """Every window of a recorded demonstration goes to the demo buffer; returns their number."""

@@ -15,9 +15,16 @@ j = 0 .. T-1 of an episode with T steps and T + 1 observations s_0 .. s_T.
   so the window with j + H == T keeps m = 1, and windows with j + H > T are dropped (there is no
   s_{j+H} to bootstrap from, and padding would invent actions that were never executed). An
   episode shorter than H yields no windows. `terminated` takes precedence when both flags are set.
-- Human corrections: a window that spans steps with h_t = 1 is kept with the actions actually
-  executed (the person's where h_t = 1, the policy's elsewhere) and has `has_intervention` set;
-  the replay buffers also put it in the demonstration buffer.
+- Human corrections (the paper: "replay windows may cross replanning blocks and include human
+  corrections"): a window that spans steps with h_t = 1 is kept with the actions actually executed
+  (the person's where h_t = 1, the policy's elsewhere) and has `has_intervention` set; the replay
+  buffers also put it in the demonstration buffer.
+- Optionally a takeover ends the policy's attempt (`takeover_ends_attempt=True`): a person steps in
+  because autonomous recovery is unlikely, so for the policy's own windows the takeover step k is a
+  terminal state worth nothing. A window that starts on a policy step and reaches k (j + H >= k) is
+  cut there like a terminated episode: its actions are a_j .. a_{k-1} padded with a_{k-1}, s' = s_k,
+  R_j sums the rewards before k, m = 0, and it holds no correction. Without the cut, a stall that the
+  person then finishes earns the person's success through the bootstrap.
 - Frames are named (episode_id, t); `proposal_key` is (episode_id, j) where the episode carries
   valid proposal masks for step j, else None.
 """
@@ -48,7 +55,18 @@ def _check_episode(episode: EpisodeRecord) -> None:
             raise ValueError(f"episode {episode.episode_id!r}: {name} must be ({t},), got {shape}")
 
 
-def episode_windows(episode: EpisodeRecord, horizon: int) -> list[Window]:
+def takeover_after(interventions: np.ndarray) -> np.ndarray:
+    """(T,) bool h_t -> (T,) int: for each step j, the first takeover step k >= j (a step with h_k = 1
+    whose predecessor has h = 0, or step 0 when h_0 = 1), or T when none follows."""
+    t_len = len(interventions)
+    starts = interventions & ~np.concatenate([[False], interventions[:-1]])  # (T,)
+    nxt = np.full(t_len + 1, t_len, dtype=np.int64)
+    for j in range(t_len - 1, -1, -1):
+        nxt[j] = j if starts[j] else nxt[j + 1]
+    return nxt[:t_len]
+
+
+def episode_windows(episode: EpisodeRecord, horizon: int, takeover_ends_attempt: bool = False) -> list[Window]:
     """All valid windows of `episode`, in step order (see the module docstring for the end rules)."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -64,13 +82,21 @@ def episode_windows(episode: EpisodeRecord, horizon: int) -> list[Window]:
     reward_cum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
     interv_cum = np.concatenate([[0], np.cumsum(interventions, dtype=np.int64)])
 
-    last_start = t_len - 1 if terminated else t_len - horizon
+    next_takeover = takeover_after(interventions) if takeover_ends_attempt else np.full(t_len, t_len)
     windows: list[Window] = []
-    for j in range(last_start + 1):
-        end = min(j + horizon, t_len)  # one past the last executed step inside the window
+    for j in range(t_len):
+        takeover = int(next_takeover[j])
+        if not interventions[j] and takeover < t_len and j + horizon >= takeover:
+            end, stop = takeover, True  # the policy's attempt ends where the person steps in
+        elif terminated and j + horizon >= t_len:
+            end, stop = t_len, True
+        elif j + horizon <= t_len:
+            end, stop = j + horizon, False
+        else:
+            continue  # runs past a time limit: no s_{j+H} to bootstrap from
         chunk = actions[j:end]
-        if end - j < horizon:  # terminated episode: pad with the last executed action
-            chunk = np.concatenate([chunk, np.repeat(actions[-1:], horizon - (end - j), axis=0)])
+        if end - j < horizon:  # a terminal state inside the window: pad with the last action before it
+            chunk = np.concatenate([chunk, np.repeat(actions[end - 1 : end], horizon - (end - j), axis=0)])
         proposal = episode.proposals.get(j)
         windows.append(
             Window(
@@ -78,7 +104,7 @@ def episode_windows(episode: EpisodeRecord, horizon: int) -> list[Window]:
                 next_obs_key=frame_key(eid, end),
                 actions=np.ascontiguousarray(chunk),
                 ret=float(reward_cum[end] - reward_cum[j]),
-                bootstrap=0.0 if (terminated and j + horizon >= t_len) else 1.0,
+                bootstrap=0.0 if stop else 1.0,
                 has_intervention=bool(interv_cum[end] - interv_cum[j] > 0),
                 proposal_key=frame_key(eid, j) if proposal is not None and proposal.any_valid else None,
             )

@@ -15,6 +15,7 @@ from console.success_bench import (
     portable_path,
     prior_fingerprint,
     run_cell,
+    settings_fingerprint,
 )
 from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
 
@@ -100,16 +101,26 @@ def test_run_specs_name_paths_relative_to_the_checkout(tmp_path, monkeypatch):
     assert portable_path(outside) == str(outside.resolve())
 
 
-def test_a_cell_from_another_prior_is_refused_not_mixed_in(tmp_path):
+def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp_path):
     prior = tmp_path / "prior"
     prior.mkdir()
     (prior / "model.safetensors").write_bytes(b"weights of the new prior")
     cfg = SuccessBenchConfig(out_dir=tmp_path / "out", prior_dir=prior)
     folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
     folder.mkdir(parents=True)
-    (folder / "cell.json").write_text(json.dumps({**_cell("graft", "liquid_transfer", 0, 1, 0.1), "prior": "0" * 16}))
-    with pytest.raises(RuntimeError, match="give the new prior its own --out"):
-        run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
-    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), "prior": prior_fingerprint(prior)}
+    same = {
+        **_cell("graft", "liquid_transfer", 0, 1, 0.1),
+        "prior": prior_fingerprint(prior),
+        "settings": settings_fingerprint("graft"),
+    }
+    for key, message in (("prior", "give the new prior its own --out"), ("settings", "give the new settings")):
+        (folder / "cell.json").write_text(json.dumps({**same, key: "0" * 16}))
+        with pytest.raises(RuntimeError, match=message):
+            run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
     (folder / "cell.json").write_text(json.dumps(same))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
+
+
+def test_settings_fingerprints_tell_the_methods_apart():
+    prints = {method: settings_fingerprint(method) for method in ("rl-fm", "rl-cp", "graft-union", "graft")}
+    assert len(set(prints.values())) == 4 and all(len(p) == 16 for p in prints.values())

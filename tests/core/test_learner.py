@@ -150,3 +150,16 @@ def test_bf16_cache_computes_misses_in_bf16_close_to_fp32():
         torch.testing.assert_close(value, again.to_tensors()[name], atol=0, rtol=0)  # a miss and its hit agree
         ref = reference.to_tensors()[name]
         assert (value - ref).norm() / ref.norm().clamp_min(1e-6) < 3e-2, name
+
+
+def test_q_warmup_keeps_the_actor_update_to_behaviour_cloning():
+    cfg = tiny_run_config("rl-cp")
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, q_warmup=2, lambda_gen=0.0))
+    learner = _learner(cfg)
+    losses_bc_only = []
+    for _ in range(3):
+        m = learner.step().metrics
+        losses_bc_only.append(abs(m["actor/loss"] - cfg.learner.lambda_bc * m["actor/bc"]) < 1e-5)
+    # The first two iterations ignore Q; from the third the actor loss carries -lambda_q Q as well.
+    assert losses_bc_only == [True, True, False]
+    assert abs(m["actor/loss"] - (cfg.learner.lambda_bc * m["actor/bc"] - cfg.learner.lambda_q * m["actor/q"])) < 1e-4

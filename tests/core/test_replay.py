@@ -17,6 +17,7 @@ from graft_core.replay import (
     sample_balanced,
     sample_proposal_demo,
 )
+from graft_core.replay.windows import takeover_after
 from graft_core.types import EpisodeRecord, ProposalMasks
 
 H, A, V, K, P = 10, 7, 2, 4, 16
@@ -111,17 +112,55 @@ def test_window_return_is_undiscounted_sum_inside_window():
 
 
 def test_intervention_windows_go_to_demo_buffer_only_when_they_span_a_correction():
+    # A takeover at step 12 (h = 1 on steps 12, 13); the policy drives again from step 14.
     ep = make_episode("int", 30, terminated=True, interventions=(12, 13))
+    ep.rewards[:] = 0.0
+    ep.rewards[29] = 1.0
     ws = episode_windows(ep, H)
     flagged = [w.obs_key[1] for w in ws if w.has_intervention]
     assert flagged == list(range(3, 14))  # windows j with j <= 13 and j + H - 1 >= 12
+    # Executed (the person's) actions are kept as they are, and the bootstrap runs across the takeover.
+    np.testing.assert_array_equal(ws[5].actions, ep.actions[5:15])
+    assert ws[5].bootstrap == 1.0 and ws[5].next_obs_key == ("int", 15)
+
     rb = buffers()
     assert rb.add_online_episode(ep) == 30
     assert rb.num_online == 30 and rb.num_demo == len(flagged)
     demo_starts = {w.obs_key[1] for w in rb.demo.sample(200, np.random.default_rng(0))}
     assert demo_starts <= set(flagged)
-    # Executed (the person's) actions are kept as they are.
-    np.testing.assert_array_equal(ws[5].actions, ep.actions[5:15])
+    # With takeovers ending the policy's attempt only windows that start on the person's steps hold one.
+    cut = episode_windows(ep, H, takeover_ends_attempt=True)
+    assert [w.obs_key[1] for w in cut if w.has_intervention] == [12, 13]
+    rb = ReplayBuffers(ReplayConfig(horizon=H, takeover_ends_attempt=True), num_views=V, max_proposals=K, num_patches=P)
+    rb.add_online_episode(ep)
+    assert rb.num_online == 30 and rb.num_demo == 2
+
+
+def test_a_takeover_ends_the_policys_attempt_with_no_value():
+    ep = make_episode("cut", 30, terminated=True, interventions=tuple(range(12, 20)))
+    ep.rewards[:] = 0.0
+    ep.rewards[29] = 1.0  # the episode succeeds after the hand-back
+    ws = {w.obs_key[1]: w for w in episode_windows(ep, H, takeover_ends_attempt=True)}
+    assert len(ws) == 30
+    # Policy windows that reach the takeover (j + H >= 12) end there: padded, worthless, no bootstrap.
+    for j in range(2, 12):
+        w = ws[j]
+        assert w.next_obs_key == ("cut", 12) and w.bootstrap == 0.0 and w.ret == 0.0
+        assert not w.has_intervention
+        np.testing.assert_array_equal(w.actions[: 12 - j], ep.actions[j:12])
+        np.testing.assert_array_equal(w.actions[12 - j :], np.repeat(ep.actions[11:12], H - (12 - j), axis=0))
+    # Earlier policy windows and the person's windows bootstrap as usual.
+    assert ws[1].next_obs_key == ("cut", 11) and ws[1].bootstrap == 1.0
+    assert ws[12].next_obs_key == ("cut", 22) and ws[12].bootstrap == 1.0 and ws[12].has_intervention
+    np.testing.assert_array_equal(ws[15].actions, ep.actions[15:25])
+    # After the hand-back the policy's windows run to the successful end and keep its reward.
+    assert ws[20].ret == 1.0 and ws[20].bootstrap == 0.0 and not ws[20].has_intervention
+
+
+def test_takeover_steps_are_the_starts_of_each_intervention():
+    h = np.zeros(12, bool)
+    h[[0, 1, 5, 6, 9]] = True
+    assert takeover_after(h).tolist() == [0, 5, 5, 5, 5, 5, 9, 9, 9, 9, 12, 12]
 
 
 def test_demonstration_goes_to_demo_and_frames_are_batched():
