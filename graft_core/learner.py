@@ -120,6 +120,15 @@ class Learner:
         metrics.update(self.prefix_source.stats())
         return LearnerStats(self.iteration, time.perf_counter() - start, metrics)
 
+    def _critic_actions(self, actions: Tensor) -> Tensor:
+        """actions (B, H, A) as the critics read them: with `critic_action_noise` every chunk, the data's and
+        the policy's, gets the same Gaussian jitter, so a critic cannot tell who acted from fine detail alone."""
+        std = self.cfg.learner.critic_action_noise
+        if std <= 0:
+            return actions
+        noise = torch.randn(actions.shape, generator=self.noise, device=actions.device, dtype=actions.dtype)
+        return actions + std * noise
+
     def _critic_state(self, state: Tensor) -> Tensor:
         """The critics read the state standardised as the policy's expert does (its fitted statistics)."""
         return self.policy.head.expert.state_norm(state)
@@ -135,9 +144,10 @@ class Learner:
         """Eq. (critic_target), eq. (critic_objective): y = R + gamma m min_i Q_target_i(s', a'), a' ~ pi(s')."""
         with torch.no_grad():
             next_actions = self.policy.act(prefix_next, state_next, generator=self.noise).actions  # (B, H, A)
+            next_actions = self._critic_actions(next_actions)
             next_q = self.critic_target(prefix_next.context, self._critic_state(state_next), next_actions)  # (C, B)
             target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
-        q = self.critic(prefix_s.context, self._critic_state(state_s), batch.actions)  # (C, B)
+        q = self.critic(prefix_s.context, self._critic_state(state_s), self._critic_actions(batch.actions))  # (C, B)
         loss, info = losses.critic_loss(q, target)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -155,7 +165,7 @@ class Learner:
             tokens = None if anchors is None else anchors.tokens
             gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
-        q_pi = self.critic(prefix_s.context, self._critic_state(state_s), out.actions)  # (C, B)
+        q_pi = self.critic(prefix_s.context, self._critic_state(state_s), self._critic_actions(out.actions))  # (C, B)
         self.critic.requires_grad_(True)
         lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup else 0.0
         loss, info = losses.actor_loss(

@@ -163,3 +163,16 @@ def test_q_warmup_keeps_the_actor_update_to_behaviour_cloning():
     # The first two iterations ignore Q; from the third the actor loss carries -lambda_q Q as well.
     assert losses_bc_only == [True, True, False]
     assert abs(m["actor/loss"] - (cfg.learner.lambda_bc * m["actor/bc"] - cfg.learner.lambda_q * m["actor/q"])) < 1e-4
+
+
+def test_critic_action_noise_jitters_every_chunk_the_critics_read():
+    cfg = tiny_run_config("rl-cp")
+    clean = _learner(cfg)
+    actions = torch.rand(64, cfg.model.expert.horizon, cfg.model.expert.action_dim) * 2 - 1
+    assert torch.equal(clean._critic_actions(actions), actions)
+    noisy_cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, critic_action_noise=0.1))
+    noisy = _learner(noisy_cfg)
+    jitter = noisy._critic_actions(actions) - actions
+    assert 0.09 < float(jitter.std()) < 0.11 and abs(float(jitter.mean())) < 0.01
+    assert not torch.equal(noisy._critic_actions(actions), noisy._critic_actions(actions))  # fresh each call
+    assert np.isfinite(list(noisy.step().metrics.values())).all()
