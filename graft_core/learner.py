@@ -70,9 +70,11 @@ class Learner:
         self.prefix_source = prefix_source or make_prefix_source(policy, buffers, cfg, device)
         self.publisher = publisher or WeightPublisher()
         expert = cfg.model.expert
-        self.critic = TwinCritic(
-            cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim
-        ).to(device)
+        with torch.random.fork_rng(devices=[]):  # the critics' initial weights follow the run's seed
+            torch.manual_seed(cfg.seed)
+            self.critic = TwinCritic(
+                cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim
+            ).to(device)
         self.critic_target = make_target(self.critic)
         lcfg = cfg.learner
         self.actor_opt = torch.optim.Adam(policy.trainable_parameters(), lr=lcfg.actor_lr)

@@ -176,3 +176,15 @@ def test_critic_action_noise_jitters_every_chunk_the_critics_read():
     assert 0.09 < float(jitter.std()) < 0.11 and abs(float(jitter.mean())) < 0.01
     assert not torch.equal(noisy._critic_actions(actions), noisy._critic_actions(actions))  # fresh each call
     assert np.isfinite(list(noisy.step().metrics.values())).all()
+
+
+def test_the_critics_initial_weights_follow_the_seed():
+    def critic_weights(seed, global_seed):
+        cfg = dataclasses.replace(tiny_run_config("rl-cp"), seed=seed)
+        torch.manual_seed(0)
+        policy = GraftPolicy(cfg.model)
+        torch.manual_seed(global_seed)  # whatever the global generator holds, the run's seed decides
+        return torch.cat([p.flatten() for p in Learner(policy, _buffers(cfg), cfg).critic.parameters()])
+
+    assert torch.equal(critic_weights(3, 0), critic_weights(3, 99))
+    assert not torch.equal(critic_weights(3, 0), critic_weights(4, 0))
