@@ -73,11 +73,24 @@ def prior_fingerprint(prior_dir: Path) -> str:
     return digest[:16]
 
 
-def settings_fingerprint(method: str) -> str:
-    """16 hex digits over the method's learning settings (learner, replay, grounding, cache; not the seed):
-    a cell made under other settings is refused rather than mixed into the table."""
-    settings = {k: v for k, v in dataclasses.asdict(method_config(method)).items() if k not in ("model", "seed")}
-    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+def learning_settings(method: str) -> dict:
+    """The method's learning settings as a cell records them: learner, replay, grounding, cache and the method
+    name (not the seed, and not the model, which the prior fixes)."""
+    return {k: v for k, v in dataclasses.asdict(method_config(method)).items() if k not in ("model", "seed")}
+
+
+def changed_settings(recorded: object, current: dict) -> list[str]:
+    """ "section.key" of every setting whose recorded value differs from the current one. A setting the cell does
+    not record was added since, and new settings default to the behaviour they extend, so it is not a change."""
+    if not isinstance(recorded, dict):
+        return ["(no settings recorded)"]
+    changed = []
+    for name, value in recorded.items():
+        if isinstance(value, dict) and isinstance(current.get(name), dict):
+            changed += [f"{name}.{k}" for k, v in value.items() if current[name].get(k, v) != v]
+        elif current.get(name, value) != value:
+            changed.append(name)
+    return changed
 
 
 def portable_path(path: Path) -> str:
@@ -98,7 +111,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
     done = run_dir / "cell.json"
-    prior, settings = prior_fingerprint(cfg.prior_dir), settings_fingerprint(method)
+    prior, settings = prior_fingerprint(cfg.prior_dir), learning_settings(method)
     if done.exists():
         cell = json.loads(done.read_text())
         if cell.get("prior") != prior:
@@ -106,9 +119,10 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
                 f"{done} was made from prior {cell.get('prior')}, not the current {prior}: "
                 "give the new prior its own --out"
             )
-        if cell.get("settings") != settings:
+        changed = changed_settings(cell.get("settings"), settings)
+        if changed:
             raise RuntimeError(
-                f"{done} was made under learner settings {cell.get('settings')}, not the current {settings}: "
+                f"{done} was made under other learning settings ({', '.join(changed)}): "
                 "give the new settings their own --out"
             )
         return cell

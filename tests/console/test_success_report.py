@@ -10,12 +10,13 @@ from console.cli import main
 from console.success_bench import (
     SuccessBenchConfig,
     cell_dir,
+    changed_settings,
     check_config,
     finished_cells,
+    learning_settings,
     portable_path,
     prior_fingerprint,
     run_cell,
-    settings_fingerprint,
 )
 from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
 
@@ -108,19 +109,30 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
     cfg = SuccessBenchConfig(out_dir=tmp_path / "out", prior_dir=prior)
     folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
     folder.mkdir(parents=True)
-    same = {
-        **_cell("graft", "liquid_transfer", 0, 1, 0.1),
-        "prior": prior_fingerprint(prior),
-        "settings": settings_fingerprint("graft"),
-    }
-    for key, message in (("prior", "give the new prior its own --out"), ("settings", "give the new settings")):
-        (folder / "cell.json").write_text(json.dumps({**same, key: "0" * 16}))
+    settings = learning_settings("graft")
+    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), "prior": prior_fingerprint(prior), "settings": settings}
+    other_q = {**settings, "learner": {**settings["learner"], "lambda_q": 0.1}}
+    for stale, message in (
+        ({"prior": "0" * 16}, "give the new prior its own --out"),
+        ({"settings": other_q}, r"other learning settings \(learner.lambda_q\)"),
+        ({"settings": {**settings, "method": "rl-cp"}}, r"\(method\)"),
+        ({"settings": None}, "no settings recorded"),
+    ):
+        (folder / "cell.json").write_text(json.dumps({**same, **stale}))
         with pytest.raises(RuntimeError, match=message):
             run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
     (folder / "cell.json").write_text(json.dumps(same))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
+    # A setting added after the cell was made (so not recorded in it) is not a change.
+    older = {**settings, "learner": {k: v for k, v in settings["learner"].items() if k != "critic_action_noise"}}
+    (folder / "cell.json").write_text(json.dumps({**same, "settings": older}))
+    assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)["settings"] == older
 
 
-def test_settings_fingerprints_tell_the_methods_apart():
-    prints = {method: settings_fingerprint(method) for method in ("rl-fm", "rl-cp", "graft-union", "graft")}
-    assert len(set(prints.values())) == 4 and all(len(p) == 16 for p in prints.values())
+def test_changed_settings_names_each_difference():
+    current = {"method": "graft", "learner": {"lambda_q": 1.0, "q_warmup": 0}}
+    assert changed_settings(current, current) == []
+    assert changed_settings({"method": "graft", "learner": {"lambda_q": 0.5, "q_warmup": 3}}, current) == [
+        "learner.lambda_q",
+        "learner.q_warmup",
+    ]
