@@ -73,24 +73,50 @@ def prior_fingerprint(prior_dir: Path) -> str:
     return digest[:16]
 
 
+SETTINGS_FILE = "settings.json"  # a cell's learning settings, written when it starts
+
+
 def learning_settings(method: str) -> dict:
-    """The method's learning settings as a cell records them: learner, replay, grounding, cache and the method
-    name (not the seed, and not the model, which the prior fixes)."""
-    return {k: v for k, v in dataclasses.asdict(method_config(method)).items() if k not in ("model", "seed")}
+    """The method's learning settings as a cell records them: learner, replay, grounding, cache, the critics'
+    architecture and the method name (not the seed, and not the rest of the model, which the prior fixes)."""
+    cfg = method_config(method)
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "seed")}
+    return {**settings, "critic": dataclasses.asdict(cfg.model.critic)}
 
 
 def changed_settings(recorded: object, current: dict) -> list[str]:
-    """ "section.key" of every setting whose recorded value differs from the current one. A setting the cell does
-    not record was added since, and new settings default to the behaviour they extend, so it is not a change."""
+    """ "section.key" of every setting whose recorded value differs from the current one, or that no longer
+    exists. A setting the cell does not record was added since; a new setting must default to the behaviour
+    it extends, so it is not a change."""
     if not isinstance(recorded, dict):
         return ["(no settings recorded)"]
     changed = []
     for name, value in recorded.items():
         if isinstance(value, dict) and isinstance(current.get(name), dict):
-            changed += [f"{name}.{k}" for k, v in value.items() if current[name].get(k, v) != v]
-        elif current.get(name, value) != value:
+            changed += [f"{name}.{k}" for k, v in value.items() if k not in current[name] or current[name][k] != v]
+        elif name not in current or current[name] != value:
             changed.append(name)
     return changed
+
+
+def checked_cell(path: Path, prior: str, settings: dict) -> dict:
+    """A finished cell's cell.json, refused when another prior or other learning settings made it."""
+    cell = json.loads(path.read_text())
+    if cell.get("prior") != prior:
+        raise RuntimeError(
+            f"{path} was made from prior {cell.get('prior')}, not the current {prior}: give the new prior its own --out"
+        )
+    check_settings(path, cell.get("settings"), settings)
+    return cell
+
+
+def check_settings(path: Path, recorded: object, current: dict) -> None:
+    changed = changed_settings(recorded, current)
+    if changed:
+        raise RuntimeError(
+            f"{path} was made under other learning settings ({', '.join(changed)}): "
+            "give the new settings their own --out"
+        )
 
 
 def portable_path(path: Path) -> str:
@@ -113,19 +139,13 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     done = run_dir / "cell.json"
     prior, settings = prior_fingerprint(cfg.prior_dir), learning_settings(method)
     if done.exists():
-        cell = json.loads(done.read_text())
-        if cell.get("prior") != prior:
-            raise RuntimeError(
-                f"{done} was made from prior {cell.get('prior')}, not the current {prior}: "
-                "give the new prior its own --out"
-            )
-        changed = changed_settings(cell.get("settings"), settings)
-        if changed:
-            raise RuntimeError(
-                f"{done} was made under other learning settings ({', '.join(changed)}): "
-                "give the new settings their own --out"
-            )
-        return cell
+        return checked_cell(done, prior, settings)
+    started = run_dir / SETTINGS_FILE
+    if started.exists():  # an interrupted cell resumes only under the settings it started with
+        check_settings(started, json.loads(started.read_text()), settings)
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        started.write_text(json.dumps(settings, indent=2))
     spec = RunSpec(
         task=task,
         method=method,
@@ -196,14 +216,15 @@ def check_config(cfg: SuccessBenchConfig) -> None:
 
 
 def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
-    """cell.json of every finished cell of this grid, in grid order."""
+    """cell.json of every finished cell of this grid, in grid order (refused as `run_cell` refuses them)."""
+    prior = prior_fingerprint(cfg.prior_dir)
     cells = []
     for seed in cfg.seeds:
         for task in cfg.tasks:
             for method in cfg.methods:
                 path = cell_dir(cfg, task, method, seed) / "cell.json"
                 if path.exists():
-                    cells.append(json.loads(path.read_text()))
+                    cells.append(checked_cell(path, prior, learning_settings(method)))
     return cells
 
 

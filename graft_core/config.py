@@ -136,7 +136,6 @@ class LearnerConfig:
     critic_lr: float = 3e-4
     grad_clip: float = 1.0
     publish_period: int = 20  # P: publish the trainable weights every P iterations
-    num_threads: int = 2  # torch threads of the learner thread
 
 
 @dataclass(frozen=True)

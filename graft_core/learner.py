@@ -30,6 +30,9 @@ from graft_core.replay.buffer import ReplayBuffers
 from graft_core.replay.sampler import sample_balanced, sample_proposal_demo
 from graft_core.types import PrefixOutput, WindowBatch
 
+CRITIC_INIT_SEED_OFFSET = 1  # the critics' initial weights and the head noise draw different streams
+CRITIC_JITTER_SEED_OFFSET = 2
+
 
 @dataclass
 class LearnerStats:
@@ -71,7 +74,7 @@ class Learner:
         self.publisher = publisher or WeightPublisher()
         expert = cfg.model.expert
         with torch.random.fork_rng(devices=[]):  # the critics' initial weights follow the run's seed
-            torch.manual_seed(cfg.seed)
+            torch.default_generator.manual_seed(cfg.seed + CRITIC_INIT_SEED_OFFSET)
             self.critic = TwinCritic(
                 cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim
             ).to(device)
@@ -80,6 +83,8 @@ class Learner:
         self.actor_opt = torch.optim.Adam(policy.trainable_parameters(), lr=lcfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lcfg.critic_lr)
         self.noise = torch.Generator(device=device).manual_seed(cfg.seed)  # head noise
+        # The critics' input jitter has its own stream, so turning it on leaves the head's noise as it was.
+        self.critic_jitter = torch.Generator(device=device).manual_seed(cfg.seed + CRITIC_JITTER_SEED_OFFSET)
         self.sampling = np.random.default_rng(cfg.seed)  # replay draws
         self.iteration = 0
         self._lock = threading.Lock()  # a checkpoint never sees a half-finished iteration
@@ -128,7 +133,7 @@ class Learner:
         std = self.cfg.learner.critic_action_noise
         if std <= 0:
             return actions
-        noise = torch.randn(actions.shape, generator=self.noise, device=actions.device, dtype=actions.dtype)
+        noise = torch.randn(actions.shape, generator=self.critic_jitter, device=actions.device, dtype=actions.dtype)
         return actions + std * noise
 
     def _critic_state(self, state: Tensor) -> Tensor:
@@ -215,6 +220,7 @@ class Learner:
                 "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(),
                 "noise_rng": self.noise.get_state(),
+                "critic_jitter_rng": self.critic_jitter.get_state(),
                 "sampling_rng": self.sampling.bit_generator.state,
             }
         )
@@ -230,5 +236,7 @@ class Learner:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.noise.set_state(state["noise_rng"])
+        if "critic_jitter_rng" in state:  # checkpoints from before the jitter had its own stream
+            self.critic_jitter.set_state(state["critic_jitter_rng"])
         self.sampling.bit_generator.state = state["sampling_rng"]
         self.iteration = int(state["iteration"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import typing
 from pathlib import Path
 
 from graft_core.config import METHODS
@@ -60,12 +61,16 @@ def parse_overrides(items: list[str]) -> dict[str, dict]:
         raise SystemExit(f"graft train: unknown setting in --set {items}: {err}") from None
     defaults = run_config_for(RunSpec())
     for section, values in overrides.items():
+        hints = typing.get_type_hints(type(getattr(defaults, section)))
         for key, got in values.items():
             want = type(getattr(getattr(defaults, section), key))
+            choices = typing.get_args(hints[key]) if typing.get_origin(hints[key]) is typing.Literal else ()
             if want is float and type(got) is int:
                 values[key] = float(got)
             elif type(got) is not want:
                 raise SystemExit(f"graft train: --set {section}.{key} wants a {want.__name__}, got {got!r}")
+            if choices and got not in choices:
+                raise SystemExit(f"graft train: --set {section}.{key} is one of {list(choices)}, got {got!r}")
     return overrides
 
 
@@ -73,7 +78,11 @@ def run(args: argparse.Namespace) -> int:
     from console.run_factory import DEFAULT_TASK, RunSpec
     from console.training import Budget, open_run, train
 
+    if args.realtime_hz is not None and args.realtime_hz <= 0:
+        raise SystemExit(f"graft train: --realtime-hz must be above 0, got {args.realtime_hz}")
     if args.resume is not None:
+        if args.set or args.realtime_hz is not None:
+            raise SystemExit("graft train: a resumed run keeps its own settings; drop --set and --realtime-hz")
         run_, budget = open_run(args.resume)
     else:
         if args.budget_steps is None and args.budget_minutes is None:

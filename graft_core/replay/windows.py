@@ -23,7 +23,8 @@ j = 0 .. T-1 of an episode with T steps and T + 1 observations s_0 .. s_T.
   because autonomous recovery is unlikely, so for the policy's own windows the takeover step k is a
   terminal state worth nothing. A window that starts on a policy step and reaches k (j + H >= k) is
   cut there like a terminated episode: its actions are a_j .. a_{k-1} padded with a_{k-1}, s' = s_k,
-  R_j sums the rewards before k, m = 0, and it holds no correction. Without the cut, a stall that the
+  R_j sums the rewards before k, m = 0, and it holds no correction; these windows are kept even where
+  the episode-end rules above would drop a window starting at j. Without the cut, a stall that the
   person then finishes earns the person's success through the bootstrap.
 - Frames are named (episode_id, t); `proposal_key` is (episode_id, j) where the episode carries
   valid proposal masks for step j, else None.

@@ -8,6 +8,7 @@ import pytest
 
 from console.cli import main
 from console.success_bench import (
+    SETTINGS_FILE,
     SuccessBenchConfig,
     cell_dir,
     changed_settings,
@@ -68,7 +69,11 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
 
 def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path, capsys):
     cfg = _cfg(tmp_path, seeds=(0,))
-    cell = _cell("rl-cp", "liquid_transfer", 0, 3, 0.25)
+    cell = {
+        **_cell("rl-cp", "liquid_transfer", 0, 3, 0.25),
+        "prior": prior_fingerprint(cfg.prior_dir),
+        "settings": learning_settings("rl-cp"),
+    }
     folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
     folder.mkdir(parents=True)
     (folder / "cell.json").write_text(json.dumps(cell))
@@ -129,10 +134,29 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)["settings"] == older
 
 
+def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp_path):
+    cfg = SuccessBenchConfig(out_dir=tmp_path)
+    folder = cell_dir(cfg, "petri_dish_delid", "rl-cp", 0)
+    folder.mkdir(parents=True)
+    started = learning_settings("rl-cp")
+    started["learner"]["lambda_gen"] = 1.0
+    (folder / SETTINGS_FILE).write_text(json.dumps(started))
+    with pytest.raises(
+        RuntimeError, match=r"settings.json was made under other learning settings \(learner.lambda_gen\)"
+    ):
+        run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
+    assert not (folder / "cell.json").exists()
+
+
 def test_changed_settings_names_each_difference():
     current = {"method": "graft", "learner": {"lambda_q": 1.0, "q_warmup": 0}}
     assert changed_settings(current, current) == []
     assert changed_settings({"method": "graft", "learner": {"lambda_q": 0.5, "q_warmup": 3}}, current) == [
         "learner.lambda_q",
         "learner.q_warmup",
+    ]
+    # A setting that no longer exists (removed or renamed) is a change too.
+    assert changed_settings({"learner": {"lambda_q": 1.0, "old_knob": 2}, "gone": 1}, current) == [
+        "learner.old_knob",
+        "gone",
     ]

@@ -26,8 +26,19 @@ def test_settings_parse_into_run_overrides_with_their_types():
         ("learner.lambda_q=abc", "wants a float"),
         ("learner.q_warmup=1.5", "wants a int"),
         ("learner.q_warmup=true", "wants a int"),
+        ("grounding.objective=bogus", "is one of"),
+        ("learner.num_threads=2", "unknown setting"),
     ],
 )
 def test_bad_settings_are_refused_with_the_reason(item, message):
     with pytest.raises(SystemExit, match=message):
         parse_overrides([item])
+
+
+def test_resume_keeps_the_runs_own_settings_and_the_rate_must_be_positive(tmp_path):
+    from console.cli import main
+
+    with pytest.raises(SystemExit, match="keeps its own settings"):
+        main(["train", "--resume", str(tmp_path), "--set", "learner.lambda_q=0.1"])
+    with pytest.raises(SystemExit, match="above 0"):
+        main(["train", "--budget-steps", "10", "--realtime-hz", "0"])

@@ -175,7 +175,26 @@ def test_critic_action_noise_jitters_every_chunk_the_critics_read():
     jitter = noisy._critic_actions(actions) - actions
     assert 0.09 < float(jitter.std()) < 0.11 and abs(float(jitter.mean())) < 0.01
     assert not torch.equal(noisy._critic_actions(actions), noisy._critic_actions(actions))  # fresh each call
+    # Every chunk a critic reads goes through it: a' and the data's chunk in each critic update, pi(s) in the actor's.
+    calls = []
+    jitter_fn = noisy._critic_actions
+    noisy._critic_actions = lambda a: calls.append(a.shape) or jitter_fn(a)
     assert np.isfinite(list(noisy.step().metrics.values())).all()
+    assert len(calls) == 2 * cfg.learner.critic_updates + cfg.learner.actor_updates
+    # The jitter has its own stream: after one iteration each, the head's noise is where it is without jitter.
+    clean.step()
+    assert torch.equal(noisy.noise.get_state(), clean.noise.get_state())
+
+
+@pytest.mark.parametrize(("method", "key"), [("rl-cp", "cm/loss"), ("rl-fm", "fm/loss")])
+def test_the_heads_generative_loss_joins_the_actor_update_only_when_weighted(method, key):
+    cfg = tiny_run_config(method)
+    assert cfg.learner.lambda_gen == 0.0
+    assert key not in _learner(cfg).step().metrics
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, lambda_gen=2.0))
+    m = _learner(cfg).step().metrics
+    expected = cfg.learner.lambda_bc * m["actor/bc"] - cfg.learner.lambda_q * m["actor/q"] + 2.0 * m["actor/gen"]
+    assert key in m and abs(m["actor/loss"] - expected) < 1e-4
 
 
 def test_the_critics_initial_weights_follow_the_seed():

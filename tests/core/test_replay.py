@@ -157,6 +157,20 @@ def test_a_takeover_ends_the_policys_attempt_with_no_value():
     assert ws[20].ret == 1.0 and ws[20].bootstrap == 0.0 and not ws[20].has_intervention
 
 
+def test_takeover_cuts_in_a_truncated_episode_with_two_takeovers():
+    # Takeovers at steps 5 and 15 (h = 1 on 5-7 and 15-24); the time limit ends the episode at step 25.
+    ep = make_episode("two", 25, terminated=False, interventions=(5, 6, 7, *range(15, 25)))
+    ws = {w.obs_key[1]: w for w in episode_windows(ep, H, takeover_ends_attempt=True)}
+    # Policy windows before each takeover are cut there, even those a time limit would otherwise drop.
+    assert all(ws[j].next_obs_key == ("two", 5) and ws[j].bootstrap == 0.0 for j in range(0, 5))
+    assert all(ws[j].next_obs_key == ("two", 15) and ws[j].bootstrap == 0.0 for j in range(8, 15))
+    # The person's windows run on as usual, across the hand-back and into the next takeover.
+    assert ws[5].next_obs_key == ("two", 15) and ws[5].bootstrap == 1.0 and ws[5].has_intervention
+    assert ws[15].next_obs_key == ("two", 25) and ws[15].bootstrap == 1.0
+    assert sorted(ws) == [*range(0, 16)]  # windows 16-24 would run past the time limit
+    assert [j for j, w in ws.items() if w.has_intervention] == [5, 6, 7, 15]
+
+
 def test_takeover_steps_are_the_starts_of_each_intervention():
     h = np.zeros(12, bool)
     h[[0, 1, 5, 6, 9]] = True
