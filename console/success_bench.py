@@ -23,7 +23,7 @@ from pathlib import Path
 from console.evaluation import evaluate
 from console.run_factory import RunSpec
 from console.training import Budget, open_run, train, trained_policy
-from graft_core.checkpoint import DEFAULT_PRIOR_DIR, WEIGHTS_FILE
+from graft_core.checkpoint import CONFIG_FILE, DEFAULT_PRIOR_DIR, WEIGHTS_FILE
 from graft_core.config import method_config
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
@@ -73,6 +73,16 @@ def prior_fingerprint(prior_dir: Path) -> str:
     return digest[:16]
 
 
+def prior_config_fingerprint(prior_dir: Path) -> str:
+    """The same for the prior's config.json, so a config-only change (flow steps, say) is not mixed in either."""
+    return hashlib.sha256((Path(prior_dir) / CONFIG_FILE).read_bytes()).hexdigest()[:16]
+
+
+def prior_identity(prior_dir: Path) -> dict[str, str]:
+    """What a cell records of its prior: the weights' and the config's fingerprints."""
+    return {"prior": prior_fingerprint(prior_dir), "prior_config": prior_config_fingerprint(prior_dir)}
+
+
 SETTINGS_FILE = "settings.json"  # a cell's learning settings, written when it starts
 
 
@@ -99,13 +109,18 @@ def changed_settings(recorded: object, current: dict) -> list[str]:
     return changed
 
 
-def checked_cell(path: Path, prior: str, settings: dict) -> dict:
-    """A finished cell's cell.json, refused when another prior or other learning settings made it."""
+def checked_cell(path: Path, prior: dict[str, str], settings: dict) -> dict:
+    """A finished cell's cell.json, refused when another prior or other learning settings made it.
+
+    `prior` is `prior_identity`; cells made before the config was fingerprinted record only the weights'.
+    """
     cell = json.loads(path.read_text())
-    if cell.get("prior") != prior:
-        raise RuntimeError(
-            f"{path} was made from prior {cell.get('prior')}, not the current {prior}: give the new prior its own --out"
-        )
+    for key, current in prior.items():
+        if cell.get(key) != current and (key == "prior" or key in cell):
+            raise RuntimeError(
+                f"{path} was made from {key} {cell.get(key)}, not the current {current}: "
+                "give the new prior its own --out"
+            )
     check_settings(path, cell.get("settings"), settings)
     return cell
 
@@ -137,7 +152,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
     done = run_dir / "cell.json"
-    prior, settings = prior_fingerprint(cfg.prior_dir), learning_settings(method)
+    prior, settings = prior_identity(cfg.prior_dir), learning_settings(method)
     if done.exists():
         return checked_cell(done, prior, settings)
     started = run_dir / SETTINGS_FILE
@@ -182,7 +197,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "grounding_chance": result.chance,
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
-        "prior": prior,
+        **prior,
         "settings": settings,
     }
     done.write_text(json.dumps(cell, indent=2))
@@ -217,7 +232,7 @@ def check_config(cfg: SuccessBenchConfig) -> None:
 
 def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
     """cell.json of every finished cell of this grid, in grid order (refused as `run_cell` refuses them)."""
-    prior = prior_fingerprint(cfg.prior_dir)
+    prior = prior_identity(cfg.prior_dir)
     cells = []
     for seed in cfg.seeds:
         for task in cfg.tasks:

@@ -16,7 +16,7 @@ from console.success_bench import (
     finished_cells,
     learning_settings,
     portable_path,
-    prior_fingerprint,
+    prior_identity,
     run_cell,
 )
 from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
@@ -71,7 +71,7 @@ def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path,
     cfg = _cfg(tmp_path, seeds=(0,))
     cell = {
         **_cell("rl-cp", "liquid_transfer", 0, 3, 0.25),
-        "prior": prior_fingerprint(cfg.prior_dir),
+        **prior_identity(cfg.prior_dir),
         "settings": learning_settings("rl-cp"),
     }
     folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
@@ -111,14 +111,16 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
     prior = tmp_path / "prior"
     prior.mkdir()
     (prior / "model.safetensors").write_bytes(b"weights of the new prior")
+    (prior / "config.json").write_text('{"model": {}}')
     cfg = SuccessBenchConfig(out_dir=tmp_path / "out", prior_dir=prior)
     folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
     folder.mkdir(parents=True)
     settings = learning_settings("graft")
-    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), "prior": prior_fingerprint(prior), "settings": settings}
+    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), **prior_identity(prior), "settings": settings}
     other_q = {**settings, "learner": {**settings["learner"], "lambda_q": 0.1}}
     for stale, message in (
         ({"prior": "0" * 16}, "give the new prior its own --out"),
+        ({"prior_config": "0" * 16}, "made from prior_config 0+, not the current"),
         ({"settings": other_q}, r"other learning settings \(learner.lambda_q\)"),
         ({"settings": {**settings, "method": "rl-cp"}}, r"\(method\)"),
         ({"settings": None}, "no settings recorded"),
@@ -132,6 +134,10 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
     older = {**settings, "learner": {k: v for k, v in settings["learner"].items() if k != "critic_action_noise"}}
     (folder / "cell.json").write_text(json.dumps({**same, "settings": older}))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)["settings"] == older
+    # A cell made before the prior's config was fingerprinted is judged by its weights alone.
+    weights_only = {k: v for k, v in same.items() if k != "prior_config"}
+    (folder / "cell.json").write_text(json.dumps(weights_only))
+    assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == weights_only
 
 
 def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp_path):
