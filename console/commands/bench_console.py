@@ -41,12 +41,13 @@ def _free_port() -> int:
 
 def _prior(prior_dir: str | None, scratch: Path) -> tuple[str, str]:
     """(prior folder, what it is): the embedded prior when present, else random weights of the default size."""
+    from console.success_bench import portable_path
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, PriorModel, save_prior
     from graft_core.config import method_config
 
     chosen = Path(prior_dir) if prior_dir else DEFAULT_PRIOR_DIR
     if (chosen / "config.json").is_file():
-        return str(chosen), f"prior {chosen}"
+        return str(chosen), f"prior {portable_path(chosen)}"  # no machine's folders in written figures
     # The speed figures depend on the model's size, not its weights.
     save_prior(scratch / "prior", PriorModel(method_config("graft").model))
     return str(scratch / "prior"), "random-weight prior of the default model config"
