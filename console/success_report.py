@@ -28,6 +28,10 @@ def _fmt(values: list[float]) -> str:
     return f"{100 * mean:.0f} ± {100 * half:.0f}" if len(values) > 1 else f"{100 * mean:.0f}"
 
 
+def _final10_rate(cell: dict) -> float:
+    return cell["final10_successes"] / max(cell["final10_episodes"], 1)
+
+
 def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     by = {(c["method"], c["task"], c["seed"]): c for c in cells}
     tasks = list(cfg.tasks)
@@ -41,17 +45,16 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     ]
     for method in cfg.methods:
         row = [method]
-        overall_final, overall_eval = [], []
         for task in tasks:
             got = [by[(method, task, s)] for s in cfg.seeds if (method, task, s) in by]
-            final = [c["final10_successes"] / max(c["final10_episodes"], 1) for c in got]
+            final = [_final10_rate(c) for c in got]
             evals = [c["eval_success_rate"] for c in got]
-            overall_final.append(final)
-            overall_eval.append(evals)
             row.append(f"{_fmt(final)} / {_fmt(evals)}" if got else "n/a")
-        per_seed_final = [statistics.fmean(v) for v in zip(*overall_final, strict=False)] if all(overall_final) else []
-        per_seed_eval = [statistics.fmean(v) for v in zip(*overall_eval, strict=False)] if all(overall_eval) else []
-        row.append(f"{_fmt(per_seed_final)} / {_fmt(per_seed_eval)}" if per_seed_final else "n/a")
+        # Overall, per seed that has every task, then mean and interval over those seeds.
+        complete = [s for s in cfg.seeds if all((method, t, s) in by for t in tasks)]
+        per_seed_final = [statistics.fmean(_final10_rate(by[(method, t, s)]) for t in tasks) for s in complete]
+        per_seed_eval = [statistics.fmean(by[(method, t, s)]["eval_success_rate"] for t in tasks) for s in complete]
+        row.append(f"{_fmt(per_seed_final)} / {_fmt(per_seed_eval)}" if complete else "n/a")
         paper = PAPER_FINAL10[method]
         row.append(
             f"{sum(paper[t] for t in tasks)}/{10 * len(tasks)} ({10 * sum(paper[t] for t in tasks) / len(tasks):.1f}%)"

@@ -67,6 +67,22 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
     assert "300 / 75" in next(line for line in compute.splitlines() if line.startswith("| rl-cp"))
 
 
+def test_overall_pairs_tasks_by_seed_and_skips_seeds_missing_a_task(tmp_path):
+    cfg = SuccessBenchConfig(
+        out_dir=tmp_path, methods=("graft",), tasks=("petri_dish_delid", "liquid_transfer"), seeds=(0, 1, 2)
+    )
+    cells = [
+        _cell("graft", "petri_dish_delid", 0, 10, 1.0),
+        _cell("graft", "petri_dish_delid", 2, 0, 0.0),
+        _cell("graft", "liquid_transfer", 1, 6, 0.6),  # seed 1 lacks the Petri dish: not in the overall
+        _cell("graft", "liquid_transfer", 2, 4, 0.2),
+    ]
+    row = next(line for line in markdown_table(cfg, cells).splitlines() if line.startswith("| graft"))
+    overall = row.split(" | ")[3]
+    # Only seed 2 has both tasks: final 10 (0 + 40) / 2 = 20 %, evaluation (0 + 20) / 2 = 10 %; one seed, no interval.
+    assert overall == "20 / 10"
+
+
 def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path, capsys):
     cfg = _cfg(tmp_path, seeds=(0,))
     cell = {
