@@ -67,15 +67,19 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
     )
 
 
+def _file_fingerprint(path: Path) -> str:
+    """The first 16 hex digits of a file's SHA-256."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def prior_fingerprint(prior_dir: Path) -> str:
-    """The first 16 hex digits of the prior weights' SHA-256: every cell of one table shares one prior."""
-    digest = hashlib.sha256((Path(prior_dir) / WEIGHTS_FILE).read_bytes()).hexdigest()
-    return digest[:16]
+    """The prior weights' fingerprint: every cell of one table shares one prior."""
+    return _file_fingerprint(Path(prior_dir) / WEIGHTS_FILE)
 
 
 def prior_config_fingerprint(prior_dir: Path) -> str:
     """The same for the prior's config.json, so a config-only change (flow steps, say) is not mixed in either."""
-    return hashlib.sha256((Path(prior_dir) / CONFIG_FILE).read_bytes()).hexdigest()[:16]
+    return _file_fingerprint(Path(prior_dir) / CONFIG_FILE)
 
 
 def prior_identity(prior_dir: Path) -> dict[str, str]:
