@@ -1,4 +1,4 @@
 """GRAFT: the method. Model, losses, replay, prefix-KV cache, learner and actor runtime.
 
-Imports only torch, numpy and the log libraries; never `sim` or `console`.
+Imports only torch, numpy, safetensors and the log libraries (mcap, foxglove, Pillow); never `sim` or `console`.
 """
