@@ -132,6 +132,7 @@ class LearnerConfig:
     lambda_gen: float = 0.0  # the head's generative objective (consistency / flow matching); 0: eq. (actor_objective)
     q_warmup: int = 0  # iterations whose actor update is BC only, while the critics learn from the first data
     critic_action_noise: float = 0.0  # std of Gaussian noise added to every chunk the critics read
+    bc_source: str = "all"  # rows L_BC clones: "all" (eq. actor_objective, both buffers) or "demo" (demo buffer only)
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

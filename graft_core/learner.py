@@ -175,11 +175,22 @@ class Learner:
         q_pi = self.critic(prefix_s.context, self._critic_state(state_s), self._critic_actions(out.actions))  # (C, B)
         self.critic.requires_grad_(True)
         lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup else 0.0
+        bc_rows = self._bc_rows(batch)
         loss, info = losses.actor_loss(
-            out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lambda_q, gen_loss, lcfg.lambda_gen
+            out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lambda_q, gen_loss, lcfg.lambda_gen, bc_rows
         )
         self._actor_step(loss)
         return {**info, **gen_info}
+
+    def _bc_rows(self, batch: WindowBatch) -> Tensor | None:
+        """Rows L_BC clones: every row (eq. actor_objective), or with bc_source "demo" only the demonstration
+        buffer's (demonstrations and intervention windows), so the policy does not clone its own stalls."""
+        source = self.cfg.learner.bc_source
+        if source == "all":
+            return None
+        if source == "demo":
+            return batch.from_demo
+        raise ValueError(f'learner.bc_source must be "all" or "demo", got {source!r}')
 
     def grounding_update(self) -> dict[str, float]:
         """Eq. (grounding_loss) on proposal-valid demo windows: an actor-only update (anchors receive it)."""

@@ -244,6 +244,7 @@ def actor_loss(
     lambda_q: float = 1.0,
     generative_loss: Tensor | None = None,
     lambda_gen: float = 1.0,
+    bc_rows: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """Eq. (actor_objective): lambda_bc * L_BC + lambda_q * L_Q (+ lambda_gen * the head's objective).
 
@@ -253,9 +254,15 @@ def actor_loss(
     has a single Q_phi (the min appears only in the target), pessimism is already in the target,
     and the mean sends gradient through every critic (the SERL / HIL-SERL learner ConRFT builds on
     does the same; cleanrl's SAC takes the min). generative_loss, a scalar, is the head's own
-    objective (consistency or flow matching), added with weight lambda_gen.
+    objective (consistency or flow matching), added with weight lambda_gen. bc_rows (B,) bool, if given,
+    keeps L_BC to those rows (the mean over them); L_Q still covers every row.
     """
-    bc = (pred_actions - target_actions.detach()).pow(2).flatten(1).sum(dim=1).mean()
+    per_row = (pred_actions - target_actions.detach()).pow(2).flatten(1).sum(dim=1)  # (B,)
+    if bc_rows is not None:
+        if not bool(bc_rows.any()):
+            raise ValueError("bc_rows selects no row to clone")
+        per_row = per_row[bc_rows]
+    bc = per_row.mean()
     q = q_values.mean(dim=0) if q_values.dim() == 2 else q_values  # (B,)
     q_term = -q.mean()
     loss = lambda_bc * bc + lambda_q * q_term

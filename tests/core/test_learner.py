@@ -165,6 +165,20 @@ def test_q_warmup_keeps_the_actor_update_to_behaviour_cloning():
     assert abs(m["actor/loss"] - (cfg.learner.lambda_bc * m["actor/bc"] - cfg.learner.lambda_q * m["actor/q"])) < 1e-4
 
 
+def test_bc_source_demo_clones_only_demonstration_buffer_rows():
+    cfg = tiny_run_config("rl-cp")
+    batch_rows = torch.tensor([False, False, True, True])
+    batch = dataclasses.make_dataclass("Rows", ["from_demo"])(batch_rows)
+    assert _learner(cfg)._bc_rows(batch) is None  # eq. (actor_objective): every row
+    demo_cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, bc_source="demo"))
+    learner = _learner(demo_cfg)
+    assert torch.equal(learner._bc_rows(batch), batch_rows)
+    assert np.isfinite(list(learner.step().metrics.values())).all()
+    bad = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, bc_source="online"))
+    with pytest.raises(ValueError, match="bc_source"):
+        _learner(bad).step()
+
+
 def test_critic_action_noise_jitters_every_chunk_the_critics_read():
     cfg = tiny_run_config("rl-cp")
     clean = _learner(cfg)

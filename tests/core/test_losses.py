@@ -342,6 +342,18 @@ def test_actor_loss_hand_value():
     assert torch.allclose(pred.grad, 0.5 * 2 * pred.detach() / 2)
 
 
+def test_actor_loss_clones_only_the_selected_rows():
+    pred = torch.tensor([[[1.0], [2.0]], [[3.0], [0.0]]], requires_grad=True)  # (B=2, H=2, A=1)
+    q = torch.tensor([2.0, 4.0])
+    loss, info = actor_loss(pred, torch.zeros(2, 2, 1), q, bc_rows=torch.tensor([False, True]))
+    assert info["actor/bc"] == pytest.approx(9.0)  # row 1 only: 3^2 + 0^2
+    assert loss.item() == pytest.approx(0.5 * 9.0 - 3.0)  # Q still averages both rows
+    loss.backward()
+    assert torch.equal(pred.grad[0], torch.zeros(2, 1))  # row 0 feels no BC (and -Q does not reach pred here)
+    with pytest.raises(ValueError, match="no row"):
+        actor_loss(pred, torch.zeros(2, 2, 1), q, bc_rows=torch.tensor([False, False]))
+
+
 # --- action heads --------------------------------------------------------------------------------
 
 
