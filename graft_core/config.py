@@ -114,6 +114,7 @@ class ReplayConfig:
     min_online_windows: int = 100  # learning starts once online replay holds this many
     batch_size: int = 64  # half online, half demo
     takeover_ends_attempt: bool = False  # True: a takeover is a worthless terminal state for the policy's windows
+    demo_windows: str = "any_step"  # online windows the demo buffer takes: any h = 1 step, or "human_start" ones
 
 
 @dataclass(frozen=True)

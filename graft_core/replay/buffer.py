@@ -123,8 +123,18 @@ class ReplayBuffers:
         windows = self._windows(episode)
         self.frames.add_episode(episode)
         self.online.add(windows)
-        self.demo.add(w for w in windows if w.has_intervention)
+        self.demo.add(w for w in windows if self._is_demo_window(w, episode))
         return len(windows)
+
+    def _is_demo_window(self, window: Window, episode: EpisodeRecord) -> bool:
+        """An intervention window (any h = 1 step, the paper); with `demo_windows` "human_start" only one that
+        starts on a person's step, so no window of the policy's own steps before a takeover is cloned."""
+        mode = self.config.demo_windows
+        if mode == "any_step":
+            return window.has_intervention
+        if mode == "human_start":
+            return bool(episode.interventions[window.obs_key[1]])
+        raise ValueError(f'replay.demo_windows must be "any_step" or "human_start", got {mode!r}')
 
     def add_episode(self, episode: EpisodeRecord) -> int:
         """Route by `episode.is_demonstration` (e.g. when rebuilding replay from episode logs)."""

@@ -134,6 +134,14 @@ def test_intervention_windows_go_to_demo_buffer_only_when_they_span_a_correction
     rb = ReplayBuffers(ReplayConfig(horizon=H, takeover_ends_attempt=True), num_views=V, max_proposals=K, num_patches=P)
     rb.add_online_episode(ep)
     assert rb.num_online == 30 and rb.num_demo == 2
+    # demo_windows "human_start": the full windows stay online, only those starting on steps 12, 13 are cloned.
+    rb = ReplayBuffers(ReplayConfig(horizon=H, demo_windows="human_start"), num_views=V, max_proposals=K, num_patches=P)
+    rb.add_online_episode(ep)
+    assert rb.num_online == 30 and rb.num_demo == 2
+    assert {w.obs_key[1] for w in rb.demo.sample(50, np.random.default_rng(0))} == {12, 13}
+    bad = ReplayBuffers(ReplayConfig(horizon=H, demo_windows="policy"), num_views=V, max_proposals=K, num_patches=P)
+    with pytest.raises(ValueError, match="demo_windows"):
+        bad.add_online_episode(ep)
 
 
 def test_a_takeover_ends_the_policys_attempt_with_no_value():
