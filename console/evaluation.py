@@ -41,11 +41,19 @@ def attention_share(attention: np.ndarray, union: np.ndarray) -> float:
     return float((weights * union[None, :]).sum(-1).mean())
 
 
-def evaluate(policy: GraftPolicy, task: str, episodes: int, seed: int = 1_000_000, progress=None) -> EvalResult:
-    """Run `episodes` frozen-policy episodes on seeds seed, seed + 1, ..."""
+def evaluate(
+    policy: GraftPolicy,
+    task: str,
+    episodes: int,
+    seed: int = 1_000_000,
+    progress=None,
+    execute_steps: int | None = None,
+) -> EvalResult:
+    """Run `episodes` frozen-policy episodes on seeds seed, seed + 1, ...; `execute_steps` actions of each
+    chunk run before the policy replans (default: the task's e, as in training)."""
     cfg = policy.cfg.prefix
     env = sim.make(task, image_size=cfg.image_size, patch_size=cfg.patch_size)
-    actor = ChunkActor(policy, EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS), seed=seed)
+    actor = ChunkActor(policy, execute_steps or EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS), seed=seed)
     views = list(cfg.views)
     result = EvalResult(task=task, episodes=episodes, successes=0)
     shares: dict[str, list[float]] = collections.defaultdict(list)

@@ -23,6 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--method", default=None, help="when POLICY is a prior: which method's policy to build")
     evaluate.add_argument("--seed", type=int, default=1_000_000, help="first evaluation seed (training uses others)")
     evaluate.add_argument("--out", type=Path, default=None, help="also write the result as JSON")
+    evaluate.add_argument(
+        "--execute-steps", type=int, default=None, help="actions run per chunk before replanning (default: the task's)"
+    )
     evaluate.set_defaults(handler=run_eval)
 
     fit = subparsers.add_parser("open-loop", help="a policy's chunks against the scripted expert's, per action dim")
@@ -73,7 +76,7 @@ def run_eval(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_postfix(success=f"{result.successes}/{done}")
 
-    result = evaluate(policy, args.task, args.episodes, args.seed, progress)
+    result = evaluate(policy, args.task, args.episodes, args.seed, progress, args.execute_steps)
     bar.close()
     print(f"{args.task}: {result.successes}/{result.episodes} successes ({100 * result.success_rate:.1f}%)")
     print(f"failure modes: {result.failure_modes}")
