@@ -53,7 +53,9 @@ def evaluate(
     chunk run before the policy replans (default: the task's e, as in training)."""
     cfg = policy.cfg.prefix
     env = sim.make(task, image_size=cfg.image_size, patch_size=cfg.patch_size)
-    actor = ChunkActor(policy, execute_steps or EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS), seed=seed)
+    if execute_steps is None:
+        execute_steps = EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS)
+    actor = ChunkActor(policy, execute_steps, seed=seed)
     views = list(cfg.views)
     result = EvalResult(task=task, episodes=episodes, successes=0)
     shares: dict[str, list[float]] = collections.defaultdict(list)

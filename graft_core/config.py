@@ -114,7 +114,7 @@ class ReplayConfig:
     min_online_windows: int = 100  # learning starts once online replay holds this many
     batch_size: int = 64  # half online, half demo
     takeover_ends_attempt: bool = False  # True: a takeover is a worthless terminal state for the policy's windows
-    demo_windows: str = "any_step"  # online windows the demo buffer takes: any h = 1 step, or "human_start" ones
+    demo_windows: Literal["any_step", "human_start"] = "any_step"  # online windows the demo buffer also takes
 
 
 @dataclass(frozen=True)
@@ -133,7 +133,7 @@ class LearnerConfig:
     lambda_gen: float = 0.0  # the head's generative objective (consistency / flow matching); 0: eq. (actor_objective)
     q_warmup: int = 0  # iterations whose actor update is BC only, while the critics learn from the first data
     critic_action_noise: float = 0.0  # std of Gaussian noise added to every chunk the critics read
-    bc_source: str = "all"  # rows L_BC clones: "all" (eq. actor_objective, both buffers) or "demo" (demo buffer only)
+    bc_source: Literal["all", "demo"] = "all"  # rows L_BC clones: both buffers (eq. actor_objective) or demo only
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

@@ -121,9 +121,10 @@ class ReplayBuffers:
         if episode.is_demonstration:
             raise ValueError(f"episode {episode.episode_id!r} is a demonstration: use add_demonstration")
         windows = self._windows(episode)
+        demo_windows = [w for w in windows if self._is_demo_window(w, episode)]  # before any buffer changes
         self.frames.add_episode(episode)
         self.online.add(windows)
-        self.demo.add(w for w in windows if self._is_demo_window(w, episode))
+        self.demo.add(demo_windows)
         return len(windows)
 
     def _is_demo_window(self, window: Window, episode: EpisodeRecord) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 import console.evaluation as evaluation
@@ -33,3 +34,5 @@ def test_evaluate_replans_every_execute_steps(monkeypatch):
     assert actor.replans == -(-steps // 4)  # one chunk per 4 steps, the last one maybe cut short
     evaluation.evaluate(policy, "pipette_tip_attach", 0)
     assert made[1].execute_steps == 3  # without the option: the task's own e
+    with pytest.raises(ValueError, match="execute_steps"):
+        evaluation.evaluate(policy, "petri_dish_delid", 1, execute_steps=0)  # refused, not the default

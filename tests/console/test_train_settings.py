@@ -27,6 +27,8 @@ def test_settings_parse_into_run_overrides_with_their_types():
         ("learner.q_warmup=1.5", "wants a int"),
         ("learner.q_warmup=true", "wants a int"),
         ("grounding.objective=bogus", "is one of"),
+        ("learner.bc_source=online", "is one of"),
+        ("replay.demo_windows=policy", "is one of"),
         ("learner.num_threads=2", "unknown setting"),
     ],
 )

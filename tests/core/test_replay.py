@@ -142,6 +142,7 @@ def test_intervention_windows_go_to_demo_buffer_only_when_they_span_a_correction
     bad = ReplayBuffers(ReplayConfig(horizon=H, demo_windows="policy"), num_views=V, max_proposals=K, num_patches=P)
     with pytest.raises(ValueError, match="demo_windows"):
         bad.add_online_episode(ep)
+    assert bad.num_online == 0 and bad.num_demo == 0  # refused before any buffer changed
 
 
 def test_a_takeover_ends_the_policys_attempt_with_no_value():
