@@ -14,6 +14,7 @@ BENCHMARKS = (
     ("sim", "console.commands.bench_sim", "control steps/s with both camera views rendered, and mask cost"),
     ("success", "console.commands.bench_success", "the paper's Table 1 in simulation: 4 methods x 4 tasks x seeds"),
     ("fit", "console.commands.bench_fit", "pretraining variants: held-out behaviour-cloning error of the prior"),
+    ("demo-bc", "console.commands.bench_demo_bc", "offline BC on the adaptation demos: how far they move the prior"),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
 )
 
