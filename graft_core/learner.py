@@ -110,13 +110,7 @@ class Learner:
         start = time.perf_counter()
         cfg = self.cfg
         self.policy.train()
-        batch = sample_balanced(self.buffers, cfg.replay.batch_size, self.sampling)
-        prefix_s, prefix_next = self._prefix_pair(batch)
-        state_s, state_next = self._states(batch.obs_keys), self._states(batch.next_obs_keys)
-        metrics: dict[str, float] = {}
-        for _ in range(cfg.learner.critic_updates):
-            metrics.update(self.critic_update(batch, prefix_s, state_s, prefix_next, state_next))
-        polyak_update(self.critic_target, self.critic, cfg.model.critic.polyak_tau)
+        batch, prefix_s, state_s, metrics = self._critic_phase()
         for _ in range(cfg.learner.actor_updates):
             metrics.update(self.actor_update(batch, prefix_s, state_s))
         self.iteration += 1
@@ -126,6 +120,25 @@ class Learner:
             self.publish()
         metrics.update(self.prefix_source.stats())
         return LearnerStats(self.iteration, time.perf_counter() - start, metrics)
+
+    def critic_step(self) -> dict[str, float]:
+        """The critics' part of one iteration alone (a balanced batch, the critic updates, the Polyak
+        update), the actor untouched: for probing what critics learn from a fixed replay."""
+        with self._lock:
+            return self._critic_phase()[3]
+
+    def _critic_phase(self) -> tuple[WindowBatch, PrefixOutput, Tensor, dict[str, float]]:
+        """Sample a balanced batch and run Algorithm 1's critic updates and Polyak update on it; returns the
+        batch, the prefix output and state of s (the actor update reuses them) and the critics' metrics."""
+        cfg = self.cfg
+        batch = sample_balanced(self.buffers, cfg.replay.batch_size, self.sampling)
+        prefix_s, prefix_next = self._prefix_pair(batch)
+        state_s, state_next = self._states(batch.obs_keys), self._states(batch.next_obs_keys)
+        metrics: dict[str, float] = {}
+        for _ in range(cfg.learner.critic_updates):
+            metrics.update(self.critic_update(batch, prefix_s, state_s, prefix_next, state_next))
+        polyak_update(self.critic_target, self.critic, cfg.model.critic.polyak_tau)
+        return batch, prefix_s, state_s, metrics
 
     def _critic_actions(self, actions: Tensor) -> Tensor:
         """actions (B, H, A) as the critics read them: with `critic_action_noise` every chunk, the data's and

@@ -15,6 +15,7 @@ BENCHMARKS = (
     ("success", "console.commands.bench_success", "the paper's Table 1 in simulation: 4 methods x 4 tasks x seeds"),
     ("fit", "console.commands.bench_fit", "pretraining variants: held-out behaviour-cloning error of the prior"),
     ("demo-bc", "console.commands.bench_demo_bc", "offline BC on the adaptation demos: how far they move the prior"),
+    ("critic", "console.commands.bench_critic", "fresh critics on a run's replay: what their action gradient says"),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
 )
 

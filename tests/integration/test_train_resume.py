@@ -88,3 +88,22 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
     assert rows[-1]["env_steps"] == sum(r.length for r in records) >= budget
     assert json.loads((run_dir / "run.json").read_text())["task"] == TASK
     assert (run_dir / "checkpoints" / "learner.pt").exists()
+
+
+def test_critic_probe_runs_on_a_recorded_run(tiny_prior_and_demos, tmp_path):
+    from console.cli import main
+
+    prior, demos = tiny_prior_and_demos
+    run_dir = tmp_path / "run"
+    args = ["--task", TASK, "--method", "rl-cp", "--budget-steps", "300", "--run-dir", str(run_dir)]
+    proc = _train([*args, "--demos", str(demos), "--num-demos", "2", "--prior", str(prior), "--no-human"])
+    output, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, output
+    out = tmp_path / "critic.json"
+    probe = ["bench", "critic", str(run_dir), "--iterations", "3", "--every", "2", "--out", str(out)]
+    assert main([*probe, "--set", "replay.takeover_ends_attempt=true"]) == 0
+    figures = json.loads(out.read_text())
+    assert [r["iteration"] for r in figures["rows"]] == [0, 2, 3]
+    assert figures["overrides"]["replay"]["takeover_ends_attempt"] is True
+    with pytest.raises(SystemExit, match="run.json not found"):
+        main(["bench", "critic", str(tmp_path)])

@@ -1,0 +1,83 @@
+"""`graft bench critic RUN`: what fresh critics, trained on a recorded run's replay, tell the actor.
+
+The replay is the run's demonstrations and its first `--episodes` online episodes, rebuilt from the
+logs under the run's own settings; the policy is the run's starting policy (the prior) or, with
+`--policy trained`, the one its learner checkpoint holds. See graft_core.bench.critic_probe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+from console.commands.bench import write_figures
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", type=Path, help="a run folder written by `graft train`")
+    parser.add_argument("--episodes", type=int, default=150, help="online episodes of the run to replay")
+    parser.add_argument("--iterations", type=int, default=1500, help="critic iterations (2 critic updates each)")
+    parser.add_argument("--every", type=int, default=300, help="critic iterations between measurements")
+    parser.add_argument("--policy", choices=("prior", "trained"), default="prior", help="the pi(s) probed")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="change one replay or learner setting, e.g. replay.takeover_ends_attempt=true",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.run_factory import RunSpec, demonstrations, run_config_for
+    from console.training import trained_policy
+    from graft_core.bench.critic_probe import run_critic_probe
+    from graft_core.checkpoint import policy_from_prior
+    from graft_core.episode_log import load_episodes
+    from graft_core.learner import Learner
+    from graft_core.replay.buffer import ReplayBuffers
+
+    spec_path = args.run / "run.json"
+    if not spec_path.exists():
+        raise SystemExit(f"graft bench critic: {spec_path} not found: RUN must be a `graft train` run folder")
+    spec = RunSpec(**json.loads(spec_path.read_text()))
+    if args.overrides:
+        from console.commands.train import parse_overrides
+
+        merged = {section: dict(values) for section, values in spec.overrides.items()}
+        for section, values in parse_overrides(args.overrides).items():
+            merged.setdefault(section, {}).update(values)
+        spec = dataclasses.replace(spec, overrides=merged)
+    policy = trained_policy(args.run)[0] if args.policy == "trained" else policy_from_prior(spec.prior_dir, spec.method)
+    cfg = dataclasses.replace(run_config_for(spec), model=policy.cfg)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    prefix = policy.cfg.prefix
+    for record in demonstrations(spec, args.run, prefix.image_size, prefix.patch_size):
+        buffers.add_demonstration(record)
+    episodes, errors = load_episodes(args.run / "episodes")
+    for error in errors:
+        print(f"skipped: {error}")
+    for record in episodes[: args.episodes]:
+        buffers.add_online_episode(record)
+    print(f"{spec.method} on {spec.task}: replay {buffers.sizes()}; {args.iterations} critic iterations")
+    rows = run_critic_probe(Learner(policy, buffers, cfg), args.iterations, args.every)
+    print(format_table(rows))
+    write_figures(args.out, {"run": str(args.run), "policy": args.policy, "overrides": spec.overrides, "rows": rows})
+    return 0
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = [
+        "| critic iterations | coherence | BC alignment | Q policy | Q recorded | Q hover |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['iteration']} | {r['coherence']:.3f} | {r['bc_alignment']:+.3f} | {r['q_policy']:.3f} "
+            f"| {r['q_data']:.3f} | {r['q_hover']:.3f} |"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,95 @@
+"""What the critics' action gradient tells the actor: fresh twin critics trained on a fixed replay.
+
+The actor's L_Q term follows dQ/da at the policy's own chunk a = pi(s). This probe trains the
+learner's critics (its own critic update, eq. critic_target and eq. critic_objective, with the actor
+held fixed) on a replay that does not change, and every `every` critic iterations measures, on one
+fixed probe set of online and demonstration windows:
+
+- coherence: ||mean_b g_b||^2 / mean_b ||g_b||^2 for g_b = dQ/da at (s_b, pi(s_b)) on online rows.
+  About 1/B when the direction depends on the state; 1 when one direction holds everywhere. A
+  coherent gradient is what Adam turns into full-size steps of the whole policy, whatever its weight.
+- BC alignment: mean cos(g_b, a_b - pi(s_b)) on demonstration rows, where a_b is the demonstrated
+  chunk, the direction L_BC pulls in. Positive: the critic agrees with the demonstrations there.
+- Q of the policy's chunk, of the recorded chunk, and of the policy's chunk with its arm motion
+  (every component but the gripper) set to zero, a hover, on the online rows.
+
+Dimension legend: B probe rows, H horizon, A action dim.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from graft_core.learner import Learner
+from graft_core.replay.sampler import make_batch
+from graft_core.types import WindowBatch
+
+GRIPPER = -1  # the last action component is the gripper; the others move the arm
+
+
+@dataclass
+class ProbeSet:
+    batch: WindowBatch
+    online_rows: Tensor  # (B,) bool
+
+
+def probe_set(learner: Learner, per_buffer: int, seed: int = 0) -> ProbeSet:
+    """`per_buffer` windows drawn once from each buffer (online first), kept for every measurement."""
+    rng = np.random.default_rng(seed)
+    online = learner.buffers.online.sample(per_buffer, rng)
+    demo = learner.buffers.demo.sample(per_buffer, rng)
+    batch = make_batch(learner.buffers, online + demo, [False] * len(online) + [True] * len(demo))
+    return ProbeSet(batch, ~batch.from_demo)
+
+
+def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float]:
+    """The figures of the module docstring for the learner's current critics and policy."""
+    batch = probe.batch
+    prefix = learner.prefix_source.get(batch.obs_keys)
+    state = learner._states(batch.obs_keys)  # (B, 8)
+    critic_state = learner._critic_state(state)
+    learner.policy.eval()
+    with torch.no_grad():
+        policy_chunk = learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(seed)).actions
+    chunk = policy_chunk.clone().requires_grad_(True)  # (B, H, A)
+    q_policy = learner.critic(prefix.context, critic_state, chunk).mean(0)  # (B,)
+    (grad,) = torch.autograd.grad(q_policy.sum(), chunk)  # (B, H, A)
+    learner.critic.zero_grad(set_to_none=True)
+    flat = grad.flatten(1)  # (B, H*A)
+    online, demo = probe.online_rows, ~probe.online_rows
+    g_online = flat[online]
+    coherence = g_online.mean(0).pow(2).sum() / g_online.pow(2).sum(1).mean().clamp_min(1e-12)
+    bc_direction = (batch.actions - policy_chunk).flatten(1)[demo]  # (B_demo, H*A)
+    alignment = torch.nn.functional.cosine_similarity(flat[demo], bc_direction, dim=1)
+    with torch.no_grad():
+        hover = policy_chunk.clone()
+        hover[..., :GRIPPER] = 0.0
+        q_hover = learner.critic(prefix.context, critic_state, hover).mean(0)  # (B,)
+        q_data = learner.critic(prefix.context, critic_state, batch.actions).mean(0)  # (B,)
+    return {
+        "coherence": float(coherence),
+        "bc_alignment": float(alignment.mean()),
+        "q_policy": float(q_policy.detach()[online].mean()),
+        "q_data": float(q_data[online].mean()),
+        "q_hover": float(q_hover[online].mean()),
+        "grad_norm": float(g_online.norm(dim=1).mean()),
+    }
+
+
+def run_critic_probe(learner: Learner, iterations: int, every: int, per_buffer: int = 128) -> list[dict[str, float]]:
+    """Train the critics for `iterations` critic iterations, measuring before the first and every `every`."""
+    if iterations < 1 or every < 1:
+        raise ValueError(f"iterations and every must be >= 1, got {iterations} and {every}")
+    if not learner.ready():
+        raise ValueError("the replay holds too few online windows for the learner to start")
+    probe = probe_set(learner, per_buffer)
+    rows = [{"iteration": 0, **measure(learner, probe)}]
+    for i in range(1, iterations + 1):
+        info = learner.critic_step()
+        if i % every == 0 or i == iterations:
+            rows.append({"iteration": i, "critic_loss": info["critic/loss"], **measure(learner, probe)})
+    return rows

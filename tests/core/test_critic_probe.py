@@ -1,0 +1,81 @@
+"""The critic probe (`graft bench critic`): its figures on a critic whose answer is known, and a short run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from graft_core.bench.critic_probe import measure, probe_set, run_critic_probe
+from graft_core.learner import Learner
+from graft_core.model.policy import GraftPolicy
+from graft_core.replay.buffer import ReplayBuffers
+from graft_core.synthetic import synthetic_episode
+from tests.tiny_config import tiny_run_config
+
+
+def _learner() -> Learner:
+    cfg = tiny_run_config("rl-cp")
+    rng = np.random.default_rng(0)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    for i in range(2):
+        buffers.add_demonstration(synthetic_episode(f"d{i}", 12, cfg.model.prefix, rng, demonstration=True))
+    for i in range(2):
+        buffers.add_online_episode(synthetic_episode(f"o{i}", 12, cfg.model.prefix, rng, success=i == 0))
+    torch.manual_seed(0)
+    return Learner(GraftPolicy(cfg.model), buffers, cfg)
+
+
+class LinearCritic(nn.Module):
+    """Q(s, a) = w . a for every state: one action direction everywhere."""
+
+    def __init__(self, w: torch.Tensor) -> None:
+        super().__init__()
+        self.w = nn.Parameter(w)
+
+    def forward(self, context, state, actions):
+        q = actions.flatten(1) @ self.w  # (B,)
+        return torch.stack([q, q])  # (C, B)
+
+
+def test_a_state_independent_critic_is_fully_coherent_and_its_alignment_is_the_cosine_to_bc():
+    learner = _learner()
+    horizon, action_dim = learner.cfg.model.expert.horizon, learner.cfg.model.expert.action_dim
+    w = torch.randn(horizon * action_dim, generator=torch.Generator().manual_seed(1))
+    learner.critic = LinearCritic(w)
+    probe = probe_set(learner, per_buffer=16)
+    figures = measure(learner, probe)
+    assert figures["coherence"] == pytest.approx(1.0, abs=1e-5)
+    # Recompute the BC alignment by hand: cos(w, a - pi(s)) on the demonstration rows.
+    batch = probe.batch
+    prefix = learner.prefix_source.get(batch.obs_keys)
+    state = learner._states(batch.obs_keys)
+    with torch.no_grad():
+        chunk = learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(0)).actions
+    direction = (batch.actions - chunk).flatten(1)[batch.from_demo]
+    expected = torch.nn.functional.cosine_similarity(direction, w[None].expand_as(direction), dim=1).mean()
+    assert figures["bc_alignment"] == pytest.approx(float(expected), abs=1e-5)
+    hover = chunk.clone()
+    hover[..., :-1] = 0.0
+    online = ~batch.from_demo
+    assert figures["q_hover"] == pytest.approx(float((hover.flatten(1) @ w)[online].mean()), abs=1e-4)
+
+
+def test_probe_trains_only_the_critics_and_measures_on_schedule():
+    learner = _learner()
+    policy_before = learner.policy.trainable_state_dict()
+    critic_before = [p.clone() for p in learner.critic.parameters()]
+    rows = run_critic_probe(learner, iterations=5, every=2, per_buffer=8)
+    assert [r["iteration"] for r in rows] == [0, 2, 4, 5]
+    for row in rows:
+        assert 0.0 <= row["coherence"] <= 1.0 + 1e-6 and -1.0 <= row["bc_alignment"] <= 1.0
+        assert np.isfinite(row["q_policy"]) and np.isfinite(row["q_hover"])
+    assert all(torch.equal(v, policy_before[k]) for k, v in learner.policy.trainable_state_dict().items())
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, learner.critic.parameters(), strict=True))
+    assert learner.iteration == 0  # critic iterations are not learner iterations: nothing is published
+
+
+def test_probe_refuses_a_bad_schedule():
+    with pytest.raises(ValueError, match="must be >= 1"):
+        run_critic_probe(_learner(), iterations=0, every=1)
