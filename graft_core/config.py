@@ -134,6 +134,10 @@ class LearnerConfig:
     q_warmup: int = 0  # iterations whose actor update is BC only, while the critics learn from the first data
     critic_action_noise: float = 0.0  # std of Gaussian noise added to every chunk the critics read
     bc_source: Literal["all", "demo"] = "all"  # rows L_BC clones: both buffers (eq. actor_objective) or demo only
+    # Weight of a conservative (CQL) critic penalty; 0: eq. (critic_objective) alone. It samples
+    # `conservative_samples` policy chunks and as many uniform random ones per state.
+    conservative_alpha: float = 0.0
+    conservative_samples: int = 4
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

@@ -167,13 +167,34 @@ class Learner:
             next_actions = self._critic_actions(next_actions)
             next_q = self.critic_target(prefix_next.context, self._critic_state(state_next), next_actions)  # (C, B)
             target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
-        q = self.critic(prefix_s.context, self._critic_state(state_s), self._critic_actions(batch.actions))  # (C, B)
+        critic_state = self._critic_state(state_s)
+        q = self.critic(prefix_s.context, critic_state, self._critic_actions(batch.actions))  # (C, B)
         loss, info = losses.critic_loss(q, target)
+        if self.cfg.learner.conservative_alpha > 0:
+            q_samples = self._q_off_data(prefix_s, state_s, critic_state)  # (C, B, M)
+            penalty, penalty_info = losses.conservative_penalty(q, q_samples)
+            loss = loss + self.cfg.learner.conservative_alpha * penalty
+            info.update(penalty_info)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.learner.grad_clip)
         self.critic_opt.step()
         return info
+
+    def _q_off_data(self, prefix_s: PrefixOutput, state_s: Tensor, critic_state: Tensor) -> Tensor:
+        """The critics at chunks other than the replay's for the same states: `conservative_samples`
+        policy samples and as many uniform random chunks in [-1, 1] each. Returns (C, B, 2M)."""
+        m = self.cfg.learner.conservative_samples
+        b = state_s.shape[0]
+        tiled = PrefixOutput.from_tensors({n: t.repeat_interleave(m, dim=0) for n, t in prefix_s.to_tensors().items()})
+        with torch.no_grad():
+            policy_chunks = self.policy.act(tiled, state_s.repeat_interleave(m, dim=0), generator=self.noise).actions
+        random_chunks = torch.rand(policy_chunks.shape, generator=self.noise, device=policy_chunks.device) * 2 - 1
+        chunks = torch.cat([policy_chunks.view(b, m, -1), random_chunks.view(b, m, -1)], dim=1)  # (B, 2M, H*A)
+        chunks = chunks.view(b * 2 * m, *policy_chunks.shape[1:])  # (B*2M, H, A)
+        context = prefix_s.context.repeat_interleave(2 * m, dim=0)  # (B*2M, d)
+        q = self.critic(context, critic_state.repeat_interleave(2 * m, dim=0), self._critic_actions(chunks))
+        return q.view(q.shape[0], b, 2 * m)  # (C, B, 2M)
 
     def actor_update(self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor) -> dict[str, float]:
         """Eq. (actor_objective) on the one-step (CP) or K-step (FM) sample (plus the head's own loss if asked)."""

@@ -231,6 +231,19 @@ def critic_loss(q_pred: Tensor, target: Tensor) -> tuple[Tensor, dict[str, float
     return loss, info
 
 
+def conservative_penalty(q_data: Tensor, q_samples: Tensor) -> tuple[Tensor, dict[str, float]]:
+    """A CQL-style regulariser (not in the paper): sum_c mean_B [logsumexp_M Q_c(s, a_m) - Q_c(s, a)].
+
+    q_data (C, B): the critics at the replay's own chunks; q_samples (C, B, M): at M other chunks of
+    the same states (the policy's samples, uniform random ones). Minimising it lowers Q off the data
+    relative to on it, so the critics' slope at the policy's chunk points back towards the data
+    instead of extrapolating (Kumar et al. 2020, CQL(H)).
+    """
+    gap = torch.logsumexp(q_samples, dim=-1) - q_data  # (C, B)
+    penalty = gap.mean(dim=1).sum()
+    return penalty, {"critic/conservative_gap": float(gap.detach().mean())}
+
+
 # ---------------------------------------------------------------------------------------------
 # Actor: eq. (actor_objective)
 # ---------------------------------------------------------------------------------------------

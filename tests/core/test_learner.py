@@ -221,3 +221,13 @@ def test_the_critics_initial_weights_follow_the_seed():
 
     assert torch.equal(critic_weights(3, 0), critic_weights(3, 99))
     assert not torch.equal(critic_weights(3, 0), critic_weights(4, 0))
+
+
+def test_conservative_penalty_is_off_by_default_and_widens_the_data_margin_when_on():
+    cfg = tiny_run_config("rl-cp")
+    assert "critic/conservative_gap" not in _learner(cfg).step().metrics
+    on = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, conservative_alpha=5.0, actor_lr=0.0))
+    learner = _learner(on)
+    gaps = [learner.step().metrics["critic/conservative_gap"] for _ in range(30)]
+    assert all(np.isfinite(gaps))
+    assert np.mean(gaps[-5:]) < np.mean(gaps[:5])  # Q off the data falls relative to Q on it

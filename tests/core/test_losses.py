@@ -10,6 +10,7 @@ import torch
 from graft_core.config import GroundingConfig
 from graft_core.losses import (
     actor_loss,
+    conservative_penalty,
     consistency_training_loss,
     critic_loss,
     critic_target,
@@ -321,6 +322,18 @@ def test_critic_loss_sums_each_critics_mse():
     loss.backward()
     assert target.grad is None
     assert torch.allclose(q_pred.grad, torch.tensor([[0.0, 1.0], [2.0, 3.0]]))  # 2 (q - y) / B
+
+
+def test_conservative_penalty_hand_value_and_gradient_signs():
+    q_data = torch.tensor([[1.0, 0.0]], requires_grad=True)  # (C=1, B=2)
+    q_samples = torch.tensor([[[0.0, 0.0], [math.log(3.0), math.log(3.0)]]], requires_grad=True)  # (1, 2, M=2)
+    penalty, info = conservative_penalty(q_data, q_samples)
+    # row 0: logsumexp(0, 0) - 1 = log 2 - 1; row 1: logsumexp(log 3, log 3) - 0 = log 6
+    expected = ((math.log(2.0) - 1.0) + math.log(6.0)) / 2
+    assert penalty.item() == pytest.approx(expected) and info["critic/conservative_gap"] == pytest.approx(expected)
+    penalty.backward()
+    assert (q_data.grad < 0).all() and (q_samples.grad > 0).all()  # descent raises Q on data, lowers it off data
+    assert torch.allclose(q_samples.grad.sum(-1), torch.full((1, 2), 0.5))  # softmax weights / B
 
 
 # --- actor ---------------------------------------------------------------------------------------
