@@ -138,6 +138,10 @@ class LearnerConfig:
     # `conservative_samples` policy chunks and as many uniform random ones per state.
     conservative_alpha: float = 0.0
     conservative_samples: int = 4
+    # What the critics read of the frozen prefix: its pooled context, or every view's patch tokens, each
+    # projected to `critic_token_width` channels and kept in patch order (where things are survives).
+    critic_input: Literal["context", "view_tokens"] = "context"
+    critic_token_width: int = 8
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

@@ -75,8 +75,15 @@ class Learner:
         expert = cfg.model.expert
         with torch.random.fork_rng(devices=[]):  # the critics' initial weights follow the run's seed
             torch.default_generator.manual_seed(cfg.seed + CRITIC_INIT_SEED_OFFSET)
+            tokens = cfg.learner.critic_input == "view_tokens"
             self.critic = TwinCritic(
-                cfg.model.critic, policy.prefix.width, expert.state_dim, expert.horizon, expert.action_dim
+                cfg.model.critic,
+                policy.prefix.width,
+                expert.state_dim,
+                expert.horizon,
+                expert.action_dim,
+                num_tokens=len(policy.prefix.views) * policy.cfg.prefix.patches_per_view if tokens else None,
+                token_width=cfg.learner.critic_token_width if tokens else None,
             ).to(device)
         self.critic_target = make_target(self.critic)
         lcfg = cfg.learner
@@ -149,6 +156,13 @@ class Learner:
         noise = torch.randn(actions.shape, generator=self.critic_jitter, device=actions.device, dtype=actions.dtype)
         return actions + std * noise
 
+    def critic_obs(self, prefix: PrefixOutput) -> Tensor:
+        """What the critics read of a prefix output: the pooled context (B, d), or with `critic_input`
+        "view_tokens" every view's patch tokens stacked (B, V, P, d)."""
+        if self.cfg.learner.critic_input == "view_tokens":
+            return torch.stack([prefix.view_tokens[v] for v in self.policy.prefix.views], dim=1)
+        return prefix.context
+
     def _critic_state(self, state: Tensor) -> Tensor:
         """The critics read the state standardised as the policy's expert does (its fitted statistics)."""
         return self.policy.head.expert.state_norm(state)
@@ -165,10 +179,12 @@ class Learner:
         with torch.no_grad():
             next_actions = self.policy.act(prefix_next, state_next, generator=self.noise).actions  # (B, H, A)
             next_actions = self._critic_actions(next_actions)
-            next_q = self.critic_target(prefix_next.context, self._critic_state(state_next), next_actions)  # (C, B)
+            next_q = self.critic_target(
+                self.critic_obs(prefix_next), self._critic_state(state_next), next_actions
+            )  # (C, B)
             target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
         critic_state = self._critic_state(state_s)
-        q = self.critic(prefix_s.context, critic_state, self._critic_actions(batch.actions))  # (C, B)
+        q = self.critic(self.critic_obs(prefix_s), critic_state, self._critic_actions(batch.actions))  # (C, B)
         loss, info = losses.critic_loss(q, target)
         if self.cfg.learner.conservative_alpha > 0:
             q_samples = self._q_off_data(prefix_s, state_s, critic_state)  # (C, B, M)
@@ -192,8 +208,8 @@ class Learner:
         random_chunks = torch.rand(policy_chunks.shape, generator=self.noise, device=policy_chunks.device) * 2 - 1
         chunks = torch.cat([policy_chunks.view(b, m, -1), random_chunks.view(b, m, -1)], dim=1)  # (B, 2M, H*A)
         chunks = chunks.view(b * 2 * m, *policy_chunks.shape[1:])  # (B*2M, H, A)
-        context = prefix_s.context.repeat_interleave(2 * m, dim=0)  # (B*2M, d)
-        q = self.critic(context, critic_state.repeat_interleave(2 * m, dim=0), self._critic_actions(chunks))
+        obs = self.critic_obs(prefix_s).repeat_interleave(2 * m, dim=0)  # (B*2M, ...)
+        q = self.critic(obs, critic_state.repeat_interleave(2 * m, dim=0), self._critic_actions(chunks))
         return q.view(q.shape[0], b, 2 * m)  # (C, B, 2M)
 
     def actor_update(self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor) -> dict[str, float]:
@@ -206,7 +222,9 @@ class Learner:
             tokens = None if anchors is None else anchors.tokens
             gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
-        q_pi = self.critic(prefix_s.context, self._critic_state(state_s), self._critic_actions(out.actions))  # (C, B)
+        q_pi = self.critic(
+            self.critic_obs(prefix_s), self._critic_state(state_s), self._critic_actions(out.actions)
+        )  # (C, B)
         self.critic.requires_grad_(True)
         lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup else 0.0
         bc_rows = self._bc_rows(batch)

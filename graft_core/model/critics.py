@@ -14,11 +14,32 @@ from graft_core.config import CriticConfig
 
 
 class TwinCritic(nn.Module):
-    """C independent MLPs on [pooled context c, state, flattened chunk]; the frozen prefix gives c."""
+    """C independent MLPs on [observation features, state, flattened chunk]; the frozen prefix gives the
+    observation, either its pooled context c (B, d) or, with `token_width` set, every view's final-layer
+    patch tokens (B, V, P, d), which each critic projects token by token to `token_width` channels and
+    flattens in patch order, so where things are in each view survives (mean pooling averages it away).
+    """
 
-    def __init__(self, cfg: CriticConfig, context_dim: int, state_dim: int, horizon: int, action_dim: int) -> None:
+    def __init__(
+        self,
+        cfg: CriticConfig,
+        context_dim: int,
+        state_dim: int,
+        horizon: int,
+        action_dim: int,
+        num_tokens: int | None = None,
+        token_width: int | None = None,
+    ) -> None:
         super().__init__()
-        in_dim = context_dim + state_dim + horizon * action_dim
+        if (num_tokens is None) != (token_width is None):
+            raise ValueError("a token-reading critic needs both num_tokens (V * P) and token_width")
+        self.reads_tokens = token_width is not None
+        obs_dim = context_dim if token_width is None else num_tokens * token_width
+        in_dim = obs_dim + state_dim + horizon * action_dim
+        self.readers = nn.ModuleList(
+            nn.Linear(context_dim, token_width) if token_width is not None else nn.Identity()
+            for _ in range(cfg.num_critics)
+        )
         self.nets = nn.ModuleList(
             nn.Sequential(
                 nn.Linear(in_dim, cfg.hidden),
@@ -32,10 +53,14 @@ class TwinCritic(nn.Module):
             for _ in range(cfg.num_critics)
         )
 
-    def forward(self, context: Tensor, state: Tensor, actions: Tensor) -> Tensor:
-        """context (B, d), state (B, 8), actions (B, H, A) -> Q values (C, B)."""
-        x = torch.cat([context, state, actions.flatten(1)], dim=-1)  # (B, d + 8 + H*A)
-        return torch.stack([net(x).squeeze(-1) for net in self.nets])  # (C, B)
+    def forward(self, obs: Tensor, state: Tensor, actions: Tensor) -> Tensor:
+        """obs (B, d) pooled context or (B, V, P, d) view tokens, state (B, 8), actions (B, H, A) -> Q (C, B)."""
+        chunk = actions.flatten(1)  # (B, H*A)
+        q = []
+        for reader, net in zip(self.readers, self.nets, strict=True):
+            features = reader(obs).flatten(1)  # (B, d) or (B, V*P*token_width)
+            q.append(net(torch.cat([features, state, chunk], dim=-1)).squeeze(-1))
+        return torch.stack(q)  # (C, B)
 
 
 def make_target(critic: TwinCritic) -> TwinCritic:

@@ -231,3 +231,14 @@ def test_conservative_penalty_is_off_by_default_and_widens_the_data_margin_when_
     gaps = [learner.step().metrics["critic/conservative_gap"] for _ in range(30)]
     assert all(np.isfinite(gaps))
     assert np.mean(gaps[-5:]) < np.mean(gaps[:5])  # Q off the data falls relative to Q on it
+
+
+def test_critics_can_read_the_view_tokens():
+    cfg = tiny_run_config("graft")
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, critic_input="view_tokens"))
+    learner = _learner(cfg)
+    readers_before = [p.clone() for p in learner.critic.readers.parameters()]
+    assert readers_before, "a token-reading critic projects each token with its own weights"
+    stats = learner.step()
+    assert np.isfinite(list(stats.metrics.values())).all()
+    assert any(not torch.equal(a, b) for a, b in zip(readers_before, learner.critic.readers.parameters(), strict=True))

@@ -94,6 +94,19 @@ def test_twin_critics_are_independent():
     assert not torch.allclose(q[0], q[1])
 
 
+def test_a_token_reading_critic_sees_where_things_are():
+    cfg = tiny_run_config("graft")
+    torch.manual_seed(0)
+    critic = TwinCritic(cfg.model.critic, 64, 8, 10, 7, num_tokens=2 * 16, token_width=4)
+    tokens, state, chunk = torch.randn(3, 2, 16, 64), torch.randn(3, 8), torch.rand(3, 10, 7)
+    q = critic(tokens, state, chunk)
+    assert q.shape == (2, 3)
+    moved = tokens.roll(1, dims=2)  # the same patch contents, one patch over in every view
+    assert not torch.allclose(critic(moved, state, chunk), q)
+    with pytest.raises(ValueError, match="needs both"):
+        TwinCritic(cfg.model.critic, 64, 8, 10, 7, num_tokens=32)
+
+
 def test_trainable_weights_round_trip_and_reject_mismatch():
     cfg = tiny_run_config("graft")
     torch.manual_seed(0)
