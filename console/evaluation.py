@@ -10,6 +10,7 @@ view. Chance level is the union's share of the view's patches, reported beside i
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,14 +49,16 @@ def evaluate(
     seed: int = 1_000_000,
     progress=None,
     execute_steps: int | None = None,
+    make_actor: Callable[[int], ChunkActor] | None = None,
 ) -> EvalResult:
     """Run `episodes` frozen-policy episodes on seeds seed, seed + 1, ...; `execute_steps` actions of each
-    chunk run before the policy replans (default: the task's e, as in training)."""
+    chunk run before the policy replans (default: the task's e, as in training). `make_actor(execute_steps)`
+    builds another actor over the same policy (a diagnostic one), default a ChunkActor seeded with `seed`."""
     cfg = policy.cfg.prefix
     env = sim.make(task, image_size=cfg.image_size, patch_size=cfg.patch_size)
     if execute_steps is None:
         execute_steps = EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS)
-    actor = ChunkActor(policy, execute_steps, seed=seed)
+    actor = make_actor(execute_steps) if make_actor is not None else ChunkActor(policy, execute_steps, seed=seed)
     views = list(cfg.views)
     result = EvalResult(task=task, episodes=episodes, successes=0)
     shares: dict[str, list[float]] = collections.defaultdict(list)

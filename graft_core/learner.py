@@ -163,6 +163,10 @@ class Learner:
             return torch.stack([prefix.view_tokens[v] for v in self.policy.prefix.views], dim=1)
         return prefix.context
 
+    def q_value(self, prefix: PrefixOutput, state: Tensor, actions: Tensor) -> Tensor:
+        """The critics' mean value (B,) of chunks `actions` (B, H, A) at prefix outputs and raw states (B, 8)."""
+        return self.critic(self.critic_obs(prefix), self._critic_state(state), actions).mean(0)
+
     def _critic_state(self, state: Tensor) -> Tensor:
         """The critics read the state standardised as the policy's expert does (its fitted statistics)."""
         return self.policy.head.expert.state_norm(state)

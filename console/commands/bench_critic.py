@@ -29,6 +29,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECTION.KEY=VALUE",
         help="change one replay or learner setting, e.g. replay.takeover_ends_attempt=true",
     )
+    parser.add_argument(
+        "--rerank",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="N",
+        help="then evaluate best-of-N (the trained critics pick among N samples per replanning) for each N",
+    )
+    parser.add_argument("--rerank-episodes", type=int, default=50, help="evaluation episodes per N")
     parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
 
 
@@ -64,10 +73,26 @@ def run(args: argparse.Namespace) -> int:
     for record in episodes[: args.episodes]:
         buffers.add_online_episode(record)
     print(f"{spec.method} on {spec.task}: replay {buffers.sizes()}; {args.iterations} critic iterations")
-    rows = run_critic_probe(Learner(policy, buffers, cfg), args.iterations, args.every)
+    learner = Learner(policy, buffers, cfg)
+    rows = run_critic_probe(learner, args.iterations, args.every)
     print(format_table(rows))
-    write_figures(args.out, {"run": str(args.run), "policy": args.policy, "overrides": spec.overrides, "rows": rows})
+    reranked = [rerank_row(learner, spec.task, n, args.rerank_episodes) for n in args.rerank]
+    figures = {"run": str(args.run), "policy": args.policy, "overrides": spec.overrides, "rows": rows}
+    write_figures(args.out, {**figures, "rerank": reranked})
     return 0
+
+
+def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
+    """Frozen evaluation of best-of-`candidates` under the trained critics, on `graft eval`'s seeds."""
+    from console.evaluation import evaluate
+    from graft_core.bench.critic_rerank import RerankingActor
+
+    result = evaluate(
+        learner.policy, task, episodes, make_actor=lambda e: RerankingActor(learner, e, candidates, seed=1_000_000)
+    )
+    row = {"candidates": candidates, "successes": result.successes, "episodes": episodes}
+    print(f"best of {candidates}: {result.successes}/{episodes} successes, failures {result.failure_modes}", flush=True)
+    return {**row, "failure_modes": result.failure_modes}
 
 
 def format_table(rows: list[dict]) -> str:

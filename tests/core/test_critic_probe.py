@@ -79,3 +79,26 @@ def test_probe_trains_only_the_critics_and_measures_on_schedule():
 def test_probe_refuses_a_bad_schedule():
     with pytest.raises(ValueError, match="must be >= 1"):
         run_critic_probe(_learner(), iterations=0, every=1)
+
+
+def test_reranking_actor_runs_the_chunk_the_critics_value_most():
+    from graft_core.bench.critic_rerank import RerankingActor
+    from graft_core.runtime.actor import ChunkActor
+    from tests.core.toy_env import ToyReachEnv
+
+    learner = _learner()
+    obs, _ = ToyReachEnv(image_size=learner.cfg.model.prefix.image_size).reset(seed=3)
+    # One candidate is the plain actor: the same seed gives the same chunk.
+    plain, single = ChunkActor(learner.policy, 4, seed=7), RerankingActor(learner, 4, candidates=1, seed=7)
+    plain.act(obs), single.act(obs)
+    np.testing.assert_allclose(single.last_chunk.actions, plain.last_chunk.actions, atol=1e-6)
+    # With several, the executed chunk is the candidate of highest value (here: largest first x action).
+    learner.q_value = lambda prefix, state, actions: actions[:, 0, 0]
+    picky = RerankingActor(learner, 4, candidates=6, seed=7)
+    first = picky.act(obs)
+    assert len(picky.queue) == 3 and first[0] == pytest.approx(picky.last_chunk.actions[0, 0])
+    rival = ChunkActor(learner.policy, 4, seed=7)
+    rival.act(obs)
+    assert picky.last_chunk.actions[0, 0] >= rival.last_chunk.actions[0, 0] - 1e-6
+    with pytest.raises(ValueError, match="candidates"):
+        RerankingActor(learner, 4, candidates=0)
