@@ -18,7 +18,12 @@ from console.commands.bench import write_figures
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", type=Path, help="a run folder written by `graft train`")
     parser.add_argument("--episodes", type=int, default=150, help="online episodes of the run to replay")
-    parser.add_argument("--iterations", type=int, default=1500, help="critic iterations (2 critic updates each)")
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        default=1500,
+        help="critic iterations (learner.critic_updates updates each, 2 by default)",
+    )
     parser.add_argument("--every", type=int, default=300, help="critic iterations between measurements")
     parser.add_argument("--policy", choices=("prior", "trained"), default="prior", help="the pi(s) probed")
     parser.add_argument(
