@@ -206,7 +206,7 @@ class Learner:
         policy samples and as many uniform random chunks in [-1, 1] each. Returns (C, B, 2M)."""
         m = self.cfg.learner.conservative_samples
         b = state_s.shape[0]
-        tiled = PrefixOutput.from_tensors({n: t.repeat_interleave(m, dim=0) for n, t in prefix_s.to_tensors().items()})
+        tiled = prefix_s.repeat_interleave(m)
         with torch.no_grad():
             policy_chunks = self.policy.act(tiled, state_s.repeat_interleave(m, dim=0), generator=self.noise).actions
         random_chunks = torch.rand(policy_chunks.shape, generator=self.noise, device=policy_chunks.device) * 2 - 1

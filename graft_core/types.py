@@ -61,6 +61,10 @@ class PrefixOutput:
             pad_mask=tensors["pad_mask"],
         )
 
+    def repeat_interleave(self, repeats: int) -> PrefixOutput:
+        """Every row `repeats` times in a row (B -> B * repeats): one prefix pass shared by several samples."""
+        return PrefixOutput.from_tensors({n: x.repeat_interleave(repeats, dim=0) for n, x in self.to_tensors().items()})
+
     def to(self, dtype: torch.dtype) -> PrefixOutput:
         """Cast the floating tensors (the mask stays bool)."""
         return PrefixOutput.from_tensors(

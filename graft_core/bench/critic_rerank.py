@@ -6,14 +6,10 @@ policy's own samples usefully, best-of-N raises success over the plain policy (N
 
 from __future__ import annotations
 
-import time
-
-import torch
-
 from graft_core.learner import Learner
-from graft_core.model.obs import batch_from_observations
-from graft_core.runtime.actor import ChunkActor, ChunkInfo
-from graft_core.types import PrefixOutput
+from graft_core.model.policy import PolicyOutput
+from graft_core.runtime.actor import ChunkActor
+from graft_core.types import ObsBatch
 
 
 class RerankingActor(ChunkActor):
@@ -23,18 +19,11 @@ class RerankingActor(ChunkActor):
         super().__init__(learner.policy, execute_steps, seed=seed)
         self.learner, self.candidates = learner, candidates
 
-    @torch.no_grad()
-    def _replan(self, obs: dict) -> None:
-        start = time.perf_counter()
-        batch = batch_from_observations([obs], self.policy.cfg.prefix, self.device)
+    def _sample(self, batch: ObsBatch) -> tuple[PolicyOutput, int]:
+        """`candidates` chunks from one prefix pass; the row the critics value most."""
         n = self.candidates
-        prefix = self.policy.encode(batch)
-        tiled = PrefixOutput.from_tensors({k: t.repeat_interleave(n, dim=0) for k, t in prefix.to_tensors().items()})
+        tiled = self.policy.encode(batch).repeat_interleave(n)
         state = batch.state.repeat_interleave(n, dim=0)  # (N, 8)
         out = self.policy.act(tiled, state, generator=self.generator, return_attention=True)  # actions (N, H, A)
         best = int(self.learner.q_value(tiled, state, out.actions).argmax()) if n > 1 else 0
-        chunk = out.actions[best].cpu().numpy()  # (H, A)
-        self.queue.extend(chunk[: self.execute_steps])
-        attention = {v: a[best].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
-        kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
-        self.last_chunk = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
+        return out, best

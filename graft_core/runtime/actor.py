@@ -15,8 +15,9 @@ import numpy as np
 import torch
 
 from graft_core.model.obs import batch_from_observations
-from graft_core.model.policy import GraftPolicy
+from graft_core.model.policy import GraftPolicy, PolicyOutput
 from graft_core.publisher import WeightPublisher
+from graft_core.types import ObsBatch
 
 
 @dataclass
@@ -69,9 +70,13 @@ class ChunkActor:
     def _replan(self, obs: dict) -> None:
         start = time.perf_counter()
         batch = batch_from_observations([obs], self.policy.cfg.prefix, self.device)
-        out = self.policy.infer(batch, generator=self.generator)
-        chunk = out.actions[0].cpu().numpy()  # (H, A)
+        out, row = self._sample(batch)
+        chunk = out.actions[row].cpu().numpy()  # (H, A)
         self.queue.extend(chunk[: self.execute_steps])
-        attention = {v: a[0].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
+        attention = {v: a[row].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
         kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
         self.last_chunk = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
+
+    def _sample(self, batch: ObsBatch) -> tuple[PolicyOutput, int]:
+        """Chunks for the one observation in `batch`, and the row of them to run (one sample: row 0)."""
+        return self.policy.infer(batch, generator=self.generator), 0
