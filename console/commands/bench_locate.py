@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     import sim
     from graft_core.bench.locate_probe import ridge_probe
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
-    from graft_core.model.obs import batch_from_frames
+    from graft_core.model.obs import batch_from_observations
 
     n_train = int(args.episodes * args.train_share)
     if args.episodes < 4 or not 1 < n_train < args.episodes:
@@ -43,13 +43,8 @@ def run(args: argparse.Namespace) -> int:
     context, tokens, offsets = [], [], []
     for seed in range(FIRST_SEED, FIRST_SEED + args.episodes):
         obs, _ = env.reset(seed=seed)
-        frames = {
-            "images": {v: obs["images"][v][None] for v in cfg.views},
-            "state": obs["state"][None],
-            "instruction": [obs["instruction"]],
-        }
         with torch.no_grad():
-            prefix = policy.encode(batch_from_frames(frames, cfg))
+            prefix = policy.encode(batch_from_observations([obs], cfg))
         context.append(prefix.context[0].numpy())  # (d,)
         tokens.append(np.concatenate([prefix.view_tokens[v][0].flatten().numpy() for v in cfg.views]))  # (V*P*d,)
         offsets.append(np.concatenate([env.object_offsets[k] for k in sorted(env.object_offsets)]))  # (2K,)

@@ -51,13 +51,11 @@ def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float
     batch = probe.batch
     prefix = learner.prefix_source.get(batch.obs_keys)
     state = learner._states(batch.obs_keys)  # (B, 8)
-    critic_state = learner._critic_state(state)
-    obs = learner.critic_obs(prefix)
     learner.policy.eval()
     with torch.no_grad():
         policy_chunk = learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(seed)).actions
     chunk = policy_chunk.clone().requires_grad_(True)  # (B, H, A)
-    q_policy = learner.critic(obs, critic_state, chunk).mean(0)  # (B,)
+    q_policy = learner.q_value(prefix, state, chunk)  # (B,)
     (grad,) = torch.autograd.grad(q_policy.sum(), chunk)  # (B, H, A)
     learner.critic.zero_grad(set_to_none=True)
     flat = grad.flatten(1)  # (B, H*A)
@@ -69,8 +67,8 @@ def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float
     with torch.no_grad():
         hover = policy_chunk.clone()
         hover[..., :GRIPPER] = 0.0
-        q_hover = learner.critic(obs, critic_state, hover).mean(0)  # (B,)
-        q_data = learner.critic(obs, critic_state, batch.actions).mean(0)  # (B,)
+        q_hover = learner.q_value(prefix, state, hover)  # (B,)
+        q_data = learner.q_value(prefix, state, batch.actions)  # (B,)
     return {
         "coherence": float(coherence),
         "bc_alignment": float(alignment.mean()),
