@@ -115,6 +115,9 @@ class ReplayConfig:
     batch_size: int = 64  # half online, half demo
     takeover_ends_attempt: bool = False  # True: a takeover is a worthless terminal state for the policy's windows
     demo_windows: Literal["any_step", "human_start"] = "any_step"  # online windows the demo buffer also takes
+    # Not the paper: every window of an autonomous success (no intervention) also enters the demo buffer,
+    # so L_BC imitates the policy's own successes (self-imitation) beside the demonstrations.
+    successes_to_demo: bool = False
 
 
 @dataclass(frozen=True)

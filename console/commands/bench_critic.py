@@ -3,6 +3,9 @@
 The replay is the run's demonstrations and its first `--episodes` online episodes, rebuilt from the
 logs under the run's own settings; the policy is the run's starting policy (the prior) or, with
 `--policy trained`, the one its learner checkpoint holds. See graft_core.bench.critic_probe.
+With `--learn`, the learner's full iterations (the actor's objective on top of the trained critics)
+then continue on the same fixed replay and the policy is evaluated after each count
+(graft_core.bench.fixed_replay).
 """
 
 from __future__ import annotations
@@ -42,7 +45,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="then evaluate best-of-N (the trained critics pick among N samples per replanning) for each N",
     )
-    parser.add_argument("--rerank-episodes", type=int, default=50, help="evaluation episodes per N")
+    parser.add_argument(
+        "--learn",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="K",
+        help="then run full learner iterations (critics and actor) on the same replay, evaluating after each K",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        "--rerank-episodes",
+        dest="eval_episodes",
+        type=int,
+        default=50,
+        help="evaluation episodes per N and per K",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
 
 
@@ -81,9 +99,10 @@ def run(args: argparse.Namespace) -> int:
     learner = Learner(policy, buffers, cfg)
     rows = run_critic_probe(learner, args.iterations, args.every)
     print(format_table(rows))
-    reranked = [rerank_row(learner, spec.task, n, args.rerank_episodes) for n in args.rerank]
+    reranked = [rerank_row(learner, spec.task, n, args.eval_episodes) for n in args.rerank]
+    learned = learn_rows(learner, spec.task, args.learn, args.eval_episodes) if args.learn else []
     figures = {"run": str(args.run), "policy": args.policy, "overrides": spec.overrides, "rows": rows}
-    write_figures(args.out, {**figures, "rerank": reranked})
+    write_figures(args.out, {**figures, "rerank": reranked, "learn": learned})
     return 0
 
 
@@ -98,6 +117,27 @@ def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
     row = {"candidates": candidates, "successes": result.successes, "episodes": episodes}
     print(f"best of {candidates}: {result.successes}/{episodes} successes, failures {result.failure_modes}", flush=True)
     return {**row, "failure_modes": result.failure_modes}
+
+
+def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dict]:
+    """Frozen evaluations of the learner's policy after each count of full iterations on the fixed replay."""
+    from console.evaluation import evaluate
+    from graft_core.bench.fixed_replay import learn_on_fixed_replay
+
+    def evaluate_policy(policy) -> dict:
+        result = evaluate(policy, task, episodes)
+        print(
+            f"after {learner.iteration} learner iterations: {result.successes}/{episodes} successes, "
+            f"failures {result.failure_modes}",
+            flush=True,
+        )
+        return {"successes": result.successes, "episodes": episodes, "failure_modes": result.failure_modes}
+
+    rows = learn_on_fixed_replay(learner, sorted(set(counts)), evaluate_policy)
+    for row in rows:
+        losses = ", ".join(f"{k} {row[k]:.3f}" for k in ("actor/bc", "actor/q", "critic/loss") if k in row)
+        print(f"iterations {row['iterations']}: {losses or 'before any'}")
+    return rows
 
 
 def format_table(rows: list[dict]) -> str:

@@ -121,7 +121,10 @@ class ReplayBuffers:
         if episode.is_demonstration:
             raise ValueError(f"episode {episode.episode_id!r} is a demonstration: use add_demonstration")
         windows = self._windows(episode)
-        demo_windows = [w for w in windows if self._is_demo_window(w, episode)]  # before any buffer changes
+        if self.config.successes_to_demo and episode.success and not episode.interventions.any():
+            demo_windows = list(windows)
+        else:
+            demo_windows = [w for w in windows if self._is_demo_window(w, episode)]  # before any buffer changes
         self.frames.add_episode(episode)
         self.online.add(windows)
         self.demo.add(demo_windows)

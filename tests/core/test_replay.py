@@ -145,6 +145,22 @@ def test_intervention_windows_go_to_demo_buffer_only_when_they_span_a_correction
     assert bad.num_online == 0 and bad.num_demo == 0  # refused before any buffer changed
 
 
+def test_successes_to_demo_clones_only_autonomous_successes():
+    config = ReplayConfig(horizon=H, successes_to_demo=True)
+    rb = ReplayBuffers(config, num_views=V, max_proposals=K, num_patches=P)
+    assert rb.add_online_episode(make_episode("auto", 20, terminated=True, success=True)) == 20
+    assert rb.num_online == 20 and rb.num_demo == 20  # every window of the autonomous success
+    rb.add_online_episode(make_episode("fail", 20, terminated=True))
+    assert rb.num_online == 40 and rb.num_demo == 20  # a failure is not cloned
+    helped = make_episode("helped", 30, terminated=True, success=True, interventions=(12, 13))
+    rb.add_online_episode(helped)
+    flagged = sum(w.has_intervention for w in episode_windows(helped, H))
+    assert rb.num_demo == 20 + flagged  # a success with a takeover: only its intervention windows, as before
+    plain = buffers()
+    plain.add_online_episode(make_episode("auto", 20, terminated=True, success=True))
+    assert plain.num_demo == 0  # off by default (the paper)
+
+
 def test_a_takeover_ends_the_policys_attempt_with_no_value():
     ep = make_episode("cut", 30, terminated=True, interventions=tuple(range(12, 20)))
     ep.rewards[:] = 0.0

@@ -101,11 +101,13 @@ def test_critic_probe_runs_on_a_recorded_run(tiny_prior_and_demos, tmp_path):
     assert proc.returncode == 0, output
     out = tmp_path / "critic.json"
     probe = ["bench", "critic", str(run_dir), "--iterations", "3", "--every", "2", "--out", str(out)]
-    rerank = ["--rerank", "1", "2", "--rerank-episodes", "1"]
+    rerank = ["--rerank", "1", "2", "--rerank-episodes", "1", "--learn", "0", "2"]
     assert main([*probe, "--set", "replay.takeover_ends_attempt=true", *rerank]) == 0
     figures = json.loads(out.read_text())
     assert [r["iteration"] for r in figures["rows"]] == [0, 2, 3]
     assert [(r["candidates"], r["episodes"]) for r in figures["rerank"]] == [(1, 1), (2, 1)]
+    assert [(r["iterations"], r["episodes"]) for r in figures["learn"]] == [(0, 1), (2, 1)]
+    assert "actor/bc" in figures["learn"][1] and 0 <= figures["learn"][1]["successes"] <= 1
     assert figures["overrides"]["replay"]["takeover_ends_attempt"] is True
     with pytest.raises(SystemExit, match="run.json not found"):
         main(["bench", "critic", str(tmp_path)])
