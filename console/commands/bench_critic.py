@@ -122,7 +122,7 @@ def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
 def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dict]:
     """Frozen evaluations of the learner's policy after each count of full iterations on the fixed replay."""
     from console.evaluation import evaluate
-    from graft_core.bench.fixed_replay import learn_on_fixed_replay
+    from graft_core.bench.fixed_replay import LOGGED, learn_on_fixed_replay
 
     def evaluate_policy(policy) -> dict:
         result = evaluate(policy, task, episodes)
@@ -135,7 +135,7 @@ def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dic
 
     rows = learn_on_fixed_replay(learner, sorted(set(counts)), evaluate_policy)
     for row in rows:
-        losses = ", ".join(f"{k} {row[k]:.3f}" for k in ("actor/bc", "actor/q", "critic/loss") if k in row)
+        losses = ", ".join(f"{k} {row[k]:.3f}" for k in LOGGED if k in row)
         print(f"iterations {row['iterations']}: {losses or 'before any'}")
     return rows
 

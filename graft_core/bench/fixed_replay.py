@@ -15,7 +15,9 @@ import numpy as np
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 
-LOGGED = ("actor/bc", "actor/q", "critic/loss")  # averaged over the iterations before each evaluation
+# Averaged over the iterations before each evaluation; actor/q is Q at the policy's chunks, critic/q_mean at
+# the replay's own: a policy that exploits the critics drives the first far above the second.
+LOGGED = ("actor/bc", "actor/q", "critic/q_mean", "critic/loss")
 
 
 def learn_on_fixed_replay(learner: Learner, counts: list[int], evaluate: Callable[[GraftPolicy], dict]) -> list[dict]:

@@ -24,7 +24,7 @@ def test_evaluates_at_each_count_and_trains_the_actor_in_between():
     assert [r["successes"] for r in rows] == [1, 2, 3]
     assert "actor/bc" not in rows[0]  # nothing was learnt before the first evaluation
     for row in rows[1:]:
-        assert row["actor/bc"] >= 0 and "actor/q" in row and row["critic/loss"] >= 0
+        assert row["actor/bc"] >= 0 and "actor/q" in row and "critic/q_mean" in row and row["critic/loss"] >= 0
     before, after = seen[0][1], seen[-1][1]
     assert any(not torch.equal(before[k], after[k]) for k in before)
 
