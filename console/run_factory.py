@@ -23,6 +23,7 @@ from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import FirstOf, OverrideChannel, SimulatedHuman
 from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics, read_metrics
 from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
+from graft_core.types import EpisodeRecord
 
 # Actions executed per chunk before replanning: the paper's pipette task replans every three.
 EXECUTE_STEPS = {"pipette_tip_attach": 3}
@@ -83,6 +84,18 @@ def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: in
     return records[: spec.num_demos]
 
 
+def replay_from_logs(spec: RunSpec, run_dir: Path, cfg: RunConfig, episodes: list[EpisodeRecord]) -> ReplayBuffers:
+    """A run's replay rebuilt from its logs alone: its demonstrations, then `episodes` (its online
+    episodes as read from the logs, in order) routed as the learner routed them."""
+    buffers = ReplayBuffers.from_run_config(cfg)
+    prefix = cfg.model.prefix
+    for record in demonstrations(spec, run_dir, prefix.image_size, prefix.patch_size):
+        buffers.add_demonstration(record)
+    for record in episodes:
+        buffers.add_online_episode(record)
+    return buffers
+
+
 def build_run(spec: RunSpec, run_dir: Path) -> Run:
     """Build (or, when run_dir already has episodes, resume) a run."""
     run_dir = Path(run_dir)
@@ -100,14 +113,10 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
     image_size = policy.cfg.prefix.image_size
     env = sim.make(spec.task, image_size=image_size, patch_size=policy.cfg.prefix.patch_size)
 
-    buffers = ReplayBuffers.from_run_config(cfg)
-    for record in demonstrations(spec, run_dir, image_size, policy.cfg.prefix.patch_size):
-        buffers.add_demonstration(record)
     episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
-    if errors:
+    if errors:  # resuming past an unreadable log would lose that episode or count it twice
         raise RuntimeError("unreadable episode logs: " + "; ".join(str(e) for e in errors))
-    for record in episodes:
-        buffers.add_online_episode(record)
+    buffers = replay_from_logs(spec, run_dir, cfg, episodes)
 
     learner = Learner(policy, buffers, cfg)
     actor = ChunkActor(copy.deepcopy(policy), EXECUTE_STEPS.get(spec.task, DEFAULT_EXECUTE_STEPS), seed=spec.seed)

@@ -65,13 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.run_factory import RunSpec, demonstrations, run_config_for
+    from console.run_factory import RunSpec, replay_from_logs, run_config_for
     from console.training import trained_policy
     from graft_core.bench.critic_probe import run_critic_probe
     from graft_core.checkpoint import policy_from_prior
     from graft_core.episode_log import load_episodes
     from graft_core.learner import Learner
-    from graft_core.replay.buffer import ReplayBuffers
 
     spec_path = args.run / "run.json"
     if not spec_path.exists():
@@ -86,15 +85,10 @@ def run(args: argparse.Namespace) -> int:
         spec = dataclasses.replace(spec, overrides=merged)
     policy = trained_policy(args.run)[0] if args.policy == "trained" else policy_from_prior(spec.prior_dir, spec.method)
     cfg = dataclasses.replace(run_config_for(spec), model=policy.cfg)
-    buffers = ReplayBuffers.from_run_config(cfg)
-    prefix = policy.cfg.prefix
-    for record in demonstrations(spec, args.run, prefix.image_size, prefix.patch_size):
-        buffers.add_demonstration(record)
     episodes, errors = load_episodes(args.run / "episodes")
-    for error in errors:
+    for error in errors:  # a probe may go on without an unreadable episode; a resume may not
         print(f"skipped: {error}")
-    for record in episodes[: args.episodes]:
-        buffers.add_online_episode(record)
+    buffers = replay_from_logs(spec, args.run, cfg, episodes[: args.episodes])
     print(f"{spec.method} on {spec.task}: replay {buffers.sizes()}; {args.iterations} critic iterations")
     learner = Learner(policy, buffers, cfg)
     rows = run_critic_probe(learner, args.iterations, args.every)
