@@ -130,7 +130,9 @@ def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dic
     rows = learn_on_fixed_replay(learner, sorted(set(counts)), evaluate_policy)
     for row in rows:
         losses = ", ".join(f"{k} {row[k]:.3f}" for k in LOGGED if k in row)
-        print(f"iterations {row['iterations']}: {losses or 'before any'}")
+        drift = " ".join(f"{d:+.3f}" for d in row["chunk_drift"])
+        moved = f"chunk RMS change {row['chunk_rms_change']:.3f}, mean change per component {drift}"
+        print(f"iterations {row['iterations']}: {losses or 'before any'}; {moved}")
     return rows
 
 

@@ -3,7 +3,10 @@
 Online, the actor's new data and its updates are entangled: a policy that collapses also fills replay
 with its collapse. On a fixed replay (a recorded run's demonstrations and first episodes) the actor's
 objective is tested alone: after each count of iterations the caller evaluates the policy as it
-stands, so BC alone and BC + Q can be compared on the same data, from the same critics.
+stands, so BC alone and BC + Q can be compared on the same data, from the same critics. Each row
+also says how the policy's chunks moved: on fixed probe windows and fixed noise, the mean change of
+every action component since the start (chunk_drift, A values) and its RMS over the chunk.
+Dimension legend: B probe rows, H horizon, A action dim.
 """
 
 from __future__ import annotations
@@ -11,7 +14,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import torch
+from torch import Tensor
 
+from graft_core.bench.critic_probe import probe_set
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 
@@ -28,6 +34,8 @@ def learn_on_fixed_replay(learner: Learner, counts: list[int], evaluate: Callabl
         raise ValueError(f"counts must be ascending, distinct and >= 0, got {counts}")
     if not learner.ready():
         raise ValueError("the replay holds too few online windows for the learner to start")
+    probe = probe_set(learner, per_buffer=64)
+    start_chunks = _chunks(learner, probe.batch.obs_keys)  # (B, H, A)
     rows: list[dict] = []
     done = 0
     for count in counts:
@@ -39,5 +47,18 @@ def learn_on_fixed_replay(learner: Learner, counts: list[int], evaluate: Callabl
                     logged[name].append(metrics[name])
             done += 1
         means = {name: float(np.mean(values)) for name, values in logged.items() if values}
-        rows.append({"iterations": count, **means, **evaluate(learner.policy)})
+        change = _chunks(learner, probe.batch.obs_keys) - start_chunks  # (B, H, A)
+        moved = {
+            "chunk_drift": change.mean(dim=(0, 1)).tolist(),
+            "chunk_rms_change": float(change.pow(2).mean().sqrt()),
+        }
+        rows.append({"iterations": count, **means, **moved, **evaluate(learner.policy)})
     return rows
+
+
+def _chunks(learner: Learner, keys: list) -> Tensor:
+    """The policy's chunks (B, H, A) at the probe windows' states, always from the same noise."""
+    learner.policy.eval()
+    with torch.no_grad():
+        prefix, state = learner.prefix_source.get(keys), learner._states(keys)
+        return learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(0)).actions

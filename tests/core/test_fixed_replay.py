@@ -23,6 +23,8 @@ def test_evaluates_at_each_count_and_trains_the_actor_in_between():
     assert [it for it, _ in seen] == [0, 2, 3] and learner.iteration == 3
     assert [r["successes"] for r in rows] == [1, 2, 3]
     assert "actor/bc" not in rows[0]  # nothing was learnt before the first evaluation
+    assert rows[0]["chunk_rms_change"] == 0.0 and rows[0]["chunk_drift"] == [0.0] * learner.cfg.model.expert.action_dim
+    assert rows[-1]["chunk_rms_change"] > 0
     for row in rows[1:]:
         assert row["actor/bc"] >= 0 and "actor/q" in row and "critic/q_mean" in row and row["critic/loss"] >= 0
     before, after = seen[0][1], seen[-1][1]
