@@ -145,6 +145,9 @@ class LearnerConfig:
     # projected to `critic_token_width` channels and kept in patch order (where things are survives).
     critic_input: Literal["context", "view_tokens"] = "context"
     critic_token_width: int = 8
+    # False (not the paper): the actor's Q term gets no gradient through the chunk's rotation components
+    # (3-5 of the 7), for experts that barely rotate, whose replay cannot tell the critics what a tilt does.
+    q_through_rotation: bool = True
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

@@ -49,6 +49,16 @@ def split_prefix(prefix: PrefixOutput, first: int) -> tuple[PrefixOutput, Prefix
     return head, tail
 
 
+ROTATION = slice(3, 6)  # a chunk's action components: x, y, z, three rotations, the gripper
+
+
+def without_rotation_grad(actions: Tensor) -> Tensor:
+    """actions (B, H, 7) with the same values, but no gradient flowing back through the rotations."""
+    return torch.cat(
+        [actions[..., : ROTATION.start], actions[..., ROTATION].detach(), actions[..., ROTATION.stop :]], -1
+    )
+
+
 def make_prefix_source(
     policy: GraftPolicy, buffers: ReplayBuffers, cfg: RunConfig, device: str = "cpu"
 ) -> PrefixSource:
@@ -226,8 +236,9 @@ class Learner:
             tokens = None if anchors is None else anchors.tokens
             gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
+        q_actions = out.actions if lcfg.q_through_rotation else without_rotation_grad(out.actions)
         q_pi = self.critic(
-            self.critic_obs(prefix_s), self._critic_state(state_s), self._critic_actions(out.actions)
+            self.critic_obs(prefix_s), self._critic_state(state_s), self._critic_actions(q_actions)
         )  # (C, B)
         self.critic.requires_grad_(True)
         lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup else 0.0

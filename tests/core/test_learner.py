@@ -242,3 +242,31 @@ def test_critics_can_read_the_view_tokens():
     stats = learner.step()
     assert np.isfinite(list(stats.metrics.values())).all()
     assert any(not torch.equal(a, b) for a, b in zip(readers_before, learner.critic.readers.parameters(), strict=True))
+
+
+def test_without_rotation_grad_keeps_values_and_stops_only_the_rotations_gradient():
+    from graft_core.learner import without_rotation_grad
+
+    actions = torch.randn(2, 3, 7, requires_grad=True)
+    out = without_rotation_grad(actions)
+    assert torch.equal(out, actions)
+    out.sum().backward()
+    expected = torch.ones(7)
+    expected[3:6] = 0.0
+    assert torch.equal(actions.grad, expected.expand(2, 3, 7))
+
+
+def test_q_through_rotation_off_routes_the_actors_q_chunk_through_the_stop(monkeypatch):
+    import graft_core.learner as learner_module
+
+    calls = []
+    real = learner_module.without_rotation_grad
+    monkeypatch.setattr(learner_module, "without_rotation_grad", lambda a: calls.append(a.shape) or real(a))
+    cfg = tiny_run_config("rl-cp")
+    on_metrics = _learner(cfg).step().metrics
+    assert calls == []  # the paper's default: Q's gradient reaches every component
+    off = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, q_through_rotation=False))
+    off_metrics = _learner(off).step().metrics
+    assert len(calls) == 1 and calls[0][-1] == 7
+    # The same values on the first step (only gradients differ), so the loss is unchanged.
+    assert off_metrics["actor/loss"] == pytest.approx(on_metrics["actor/loss"], abs=1e-6)
