@@ -108,9 +108,7 @@ def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
     result = evaluate(
         learner.policy, task, episodes, make_actor=lambda e: RerankingActor(learner, e, candidates, seed=1_000_000)
     )
-    row = {"candidates": candidates, "successes": result.successes, "episodes": episodes}
-    print(f"best of {candidates}: {result.successes}/{episodes} successes, failures {result.failure_modes}", flush=True)
-    return {**row, "failure_modes": result.failure_modes}
+    return {"candidates": candidates, **evaluation_row(result, f"best of {candidates}")}
 
 
 def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dict]:
@@ -119,13 +117,7 @@ def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dic
     from graft_core.bench.fixed_replay import LOGGED, learn_on_fixed_replay
 
     def evaluate_policy(policy) -> dict:
-        result = evaluate(policy, task, episodes)
-        print(
-            f"after {learner.iteration} learner iterations: {result.successes}/{episodes} successes, "
-            f"failures {result.failure_modes}",
-            flush=True,
-        )
-        return {"successes": result.successes, "episodes": episodes, "failure_modes": result.failure_modes}
+        return evaluation_row(evaluate(policy, task, episodes), f"after {learner.iteration} learner iterations")
 
     rows = learn_on_fixed_replay(learner, sorted(set(counts)), evaluate_policy)
     for row in rows:
@@ -134,6 +126,12 @@ def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dic
         moved = f"chunk RMS change {row['chunk_rms_change']:.3f}, mean change per component {drift}"
         print(f"iterations {row['iterations']}: {losses or 'before any'}; {moved}")
     return rows
+
+
+def evaluation_row(result, label: str) -> dict:
+    """An evaluation's figures for the JSON rows, printed as they come in."""
+    print(f"{label}: {result.successes}/{result.episodes} successes, failures {result.failure_modes}", flush=True)
+    return {"successes": result.successes, "episodes": result.episodes, "failure_modes": result.failure_modes}
 
 
 def format_table(rows: list[dict]) -> str:

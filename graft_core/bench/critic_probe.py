@@ -26,7 +26,7 @@ from torch import Tensor
 
 from graft_core.learner import Learner
 from graft_core.replay.sampler import make_batch
-from graft_core.types import WindowBatch
+from graft_core.types import PrefixOutput, WindowBatch
 
 GRIPPER = -1  # the last action component is the gripper; the others move the arm
 
@@ -46,14 +46,21 @@ def probe_set(learner: Learner, per_buffer: int, seed: int = 0) -> ProbeSet:
     return ProbeSet(batch, ~batch.from_demo)
 
 
+def policy_chunks(learner: Learner, keys: list, seed: int = 0) -> tuple[PrefixOutput, Tensor, Tensor]:
+    """The prefix output, raw state (B, 8) and the policy's chunk (B, H, A) at windows `keys`, the chunk
+    sampled in eval mode from noise seeded with `seed`, so repeated calls compare like with like."""
+    prefix = learner.prefix_source.get(keys)
+    state = learner._states(keys)  # (B, 8)
+    learner.policy.eval()
+    with torch.no_grad():
+        chunk = learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(seed)).actions
+    return prefix, state, chunk
+
+
 def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float]:
     """The figures of the module docstring for the learner's current critics and policy."""
     batch = probe.batch
-    prefix = learner.prefix_source.get(batch.obs_keys)
-    state = learner._states(batch.obs_keys)  # (B, 8)
-    learner.policy.eval()
-    with torch.no_grad():
-        policy_chunk = learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(seed)).actions
+    prefix, state, policy_chunk = policy_chunks(learner, batch.obs_keys, seed)
     chunk = policy_chunk.clone().requires_grad_(True)  # (B, H, A)
     q_policy = learner.q_value(prefix, state, chunk)  # (B,)
     (grad,) = torch.autograd.grad(q_policy.sum(), chunk)  # (B, H, A)

@@ -14,15 +14,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-import torch
-from torch import Tensor
 
-from graft_core.bench.critic_probe import probe_set
+from graft_core.bench.critic_probe import policy_chunks, probe_set
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 
 # Averaged over the iterations before each evaluation; actor/q is Q at the policy's chunks, critic/q_mean at
-# the replay's own: a policy that exploits the critics drives the first far above the second.
+# the batch's recorded chunks (online and demonstration rows alike), to read beside each other.
 LOGGED = ("actor/bc", "actor/q", "critic/q_mean", "critic/loss")
 
 
@@ -35,7 +33,7 @@ def learn_on_fixed_replay(learner: Learner, counts: list[int], evaluate: Callabl
     if not learner.ready():
         raise ValueError("the replay holds too few online windows for the learner to start")
     probe = probe_set(learner, per_buffer=64)
-    start_chunks = _chunks(learner, probe.batch.obs_keys)  # (B, H, A)
+    start_chunks = policy_chunks(learner, probe.batch.obs_keys)[2]  # (B, H, A)
     rows: list[dict] = []
     done = 0
     for count in counts:
@@ -47,18 +45,10 @@ def learn_on_fixed_replay(learner: Learner, counts: list[int], evaluate: Callabl
                     logged[name].append(metrics[name])
             done += 1
         means = {name: float(np.mean(values)) for name, values in logged.items() if values}
-        change = _chunks(learner, probe.batch.obs_keys) - start_chunks  # (B, H, A)
+        change = policy_chunks(learner, probe.batch.obs_keys)[2] - start_chunks  # (B, H, A)
         moved = {
             "chunk_drift": change.mean(dim=(0, 1)).tolist(),
             "chunk_rms_change": float(change.pow(2).mean().sqrt()),
         }
         rows.append({"iterations": count, **means, **moved, **evaluate(learner.policy)})
     return rows
-
-
-def _chunks(learner: Learner, keys: list) -> Tensor:
-    """The policy's chunks (B, H, A) at the probe windows' states, always from the same noise."""
-    learner.policy.eval()
-    with torch.no_grad():
-        prefix, state = learner.prefix_source.get(keys), learner._states(keys)
-        return learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(0)).actions

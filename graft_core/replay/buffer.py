@@ -121,10 +121,7 @@ class ReplayBuffers:
         if episode.is_demonstration:
             raise ValueError(f"episode {episode.episode_id!r} is a demonstration: use add_demonstration")
         windows = self._windows(episode)
-        if self.config.successes_to_demo and episode.success and not episode.interventions.any():
-            demo_windows = list(windows)
-        else:
-            demo_windows = [w for w in windows if self._is_demo_window(w, episode)]  # before any buffer changes
+        demo_windows = [w for w in windows if self._is_demo_window(w, episode)]  # before any buffer changes
         self.frames.add_episode(episode)
         self.online.add(windows)
         self.demo.add(demo_windows)
@@ -132,7 +129,10 @@ class ReplayBuffers:
 
     def _is_demo_window(self, window: Window, episode: EpisodeRecord) -> bool:
         """An intervention window (any h = 1 step, the paper); with `demo_windows` "human_start" only one that
-        starts on a person's step, so no window of the policy's own steps before a takeover is cloned."""
+        starts on a person's step, so no window of the policy's own steps before a takeover is cloned. With
+        `successes_to_demo` every window of an autonomous success (no h = 1 step) is one too."""
+        if self.config.successes_to_demo and episode.success and not episode.interventions.any():
+            return True
         mode = self.config.demo_windows
         if mode == "any_step":
             return window.has_intervention
