@@ -16,6 +16,7 @@ import torch
 
 from graft_core.model.obs import batch_from_frames
 from graft_core.model.policy import GraftPolicy
+from graft_core.precision import bf16_autocast_is_fast
 from graft_core.prefix_cache import PrefixKVCache
 from graft_core.replay.frames import FrameStore
 from graft_core.types import FrameKey, PrefixOutput
@@ -31,13 +32,16 @@ class PrefixSource(abc.ABC):
 
 
 class FreshPrefix(PrefixSource):
-    """`bf16=True` runs the prefix under bfloat16 autocast (about 1.8x faster on this CPU); the cache uses
-    it when it stores bf16 anyway, so a miss and a later hit of the same frame carry the same precision."""
+    """`bf16=True` runs the prefix under bfloat16 autocast (about 1.8x faster on a CPU with bf16 matrix
+    units); the cache uses it when it stores bf16 anyway, so a miss and a later hit of the same frame
+    carry the same precision. Where the hardware has no bf16 math the autocast stays off (it would be
+    ~100x slower there, graft_core.precision) and the prefix runs in float32."""
 
     def __init__(
         self, policy: GraftPolicy, frames: FrameStore, device: torch.device | str = "cpu", bf16: bool = False
     ) -> None:
-        self.policy, self.frames, self.device, self.bf16 = policy, frames, device, bf16
+        self.policy, self.frames, self.device = policy, frames, device
+        self.bf16 = bf16 and bf16_autocast_is_fast(torch.device(device).type)
 
     def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
         obs = batch_from_frames(self.frames.get(keys), self.policy.cfg.prefix, self.device)

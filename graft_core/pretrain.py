@@ -52,6 +52,7 @@ from graft_core.checkpoint import (
 )
 from graft_core.config import ModelConfig
 from graft_core.demos import DemoDataset, demo_dataset
+from graft_core.precision import bf16_autocast_is_fast
 from graft_core.types import EpisodeRecord, ObsBatch
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -86,7 +87,8 @@ class PretrainConfig:
     fit_state_norm: bool = True
     checkpoint_every: int = 1500  # steps between resumable checkpoints (~13 minutes of work)
     keep_checkpoints: int = 3  # older checkpoints are deleted
-    # bf16 autocast for the prefix, most of the compute (15-20 % faster on a CPU with bf16 matrix units);
+    # bf16 autocast for the prefix, most of the compute (15-20 % faster on a CPU with bf16 matrix units;
+    # skipped on a CPU without them, where it is ~100x slower: graft_core.precision);
     # anchors and heads run in float32: consistency training compares nearby outputs bf16 would blur.
     bf16_prefix: bool = True
     seed: int = 0
@@ -136,7 +138,7 @@ def bc_losses(
     generator: torch.Generator,
 ) -> tuple[Tensor, dict[str, float]]:
     """The pretraining objective of one batch; chunks (B, H, A). The prefix runs with gradients."""
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_prefix):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_prefix and bf16_autocast_is_fast("cpu")):
         prefix = prior.prefix(obs)
     prefix = prefix.to(torch.float32)
     anchor_tokens = prior.anchors(prefix.view_tokens, prefix.context).tokens if use_anchors else None

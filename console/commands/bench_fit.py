@@ -13,12 +13,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--held-out", type=int, default=5, help="last episodes (by name) scored, not trained on")
     parser.add_argument("--steps", type=int, default=400, help="pretraining steps per variant")
     parser.add_argument("--eval-every", type=int, default=100, help="steps between held-out scores")
+    parser.add_argument(
+        "--variants", type=int, nargs="+", default=None, help="variant numbers to run, 1-based (default: all)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
 
 
 def run(args: argparse.Namespace) -> int:
-    from graft_core.bench.fit_bench import format_fit_table, run_fit_benchmark
+    from graft_core.bench.fit_bench import format_fit_table, run_fit_benchmark, select_variants
     from graft_core.episode_log import load_episodes
 
     records, errors = load_episodes(args.demos)
@@ -27,9 +30,13 @@ def run(args: argparse.Namespace) -> int:
     demos = [r for r in records if r.is_demonstration]
     if len(demos) <= args.held_out or args.held_out < 1:
         raise SystemExit(f"graft bench fit: {args.demos}: {len(demos)} demonstrations, need more than --held-out")
+    try:
+        variants = select_variants(args.variants)
+    except ValueError as error:
+        raise SystemExit(f"graft bench fit: {error}") from error
     train, held = demos[: -args.held_out], demos[-args.held_out :]
     print(f"{args.demos}: {len(train)} episodes to train, {len(held)} held out; {args.steps} steps per variant")
-    rows = run_fit_benchmark(train, held, args.steps, args.eval_every, seed=args.seed)
+    rows = run_fit_benchmark(train, held, args.steps, args.eval_every, variants, seed=args.seed)
     print(format_fit_table(rows))
     write_figures(args.out, rows)
     return 0

@@ -14,6 +14,7 @@ import shlex
 import time
 from pathlib import Path
 
+from graft_core.config import ExpertConfig, ModelConfig
 from graft_core.pretrain import PretrainConfig
 
 # Pretraining demonstrations randomise objects within +-20 mm; adaptation and evaluation use the
@@ -60,6 +61,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--keep-checkpoints", type=int, default=defaults.keep_checkpoints, help="resumable checkpoints kept"
+    )
+    expert = ExpertConfig()
+    parser.add_argument(
+        "--expert-width", type=int, default=expert.width, help="token width of both heads' action experts"
+    )
+    parser.add_argument(
+        "--expert-mlp-width", type=int, default=expert.mlp_width, help="MLP width of the action experts' layers"
     )
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
@@ -140,11 +148,14 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from graft_core.checkpoint import read_config, save_prior
-    from graft_core.config import ModelConfig
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
     model_cfg = ModelConfig()
+    model_cfg = dataclasses.replace(
+        model_cfg,
+        expert=dataclasses.replace(model_cfg.expert, width=args.expert_width, mlp_width=args.expert_mlp_width),
+    )
     demos_dir = args.demos or args.out / "demos"
     records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)
 

@@ -5,7 +5,8 @@ pretraining step (`graft_core.pretrain.train_step`) and, every `eval_every` step
 consistency head's one-step sample (what rl-cp executes) against the demonstrated chunks of the
 held-out episodes: mean squared error over the chunk, and RMS error of x, y, z and the gripper.
 The variants are what decided the pretraining recipe: state and time added to every action token or
-only as their own tokens, and the weight of consistency training against the behaviour-cloning term.
+only as their own tokens, the weight of consistency training against the behaviour-cloning term, and
+the action expert's size.
 Dimension legend: W held-out windows, H horizon, A action dim.
 """
 
@@ -33,6 +34,7 @@ class FitVariant:
     fuse_conditioning: bool
     lambda_consistency: float
     lambda_flow: float = 1.0
+    expert_scale: int = 1  # both heads' action experts this many times as wide (token and MLP width)
 
 
 VARIANTS = (
@@ -40,7 +42,18 @@ VARIANTS = (
     FitVariant("state/time added to action tokens, CT weight 1", fuse_conditioning=True, lambda_consistency=1.0),
     FitVariant("state/time added to action tokens, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01),
     FitVariant("state/time added, BC term only", fuse_conditioning=True, lambda_consistency=0.0, lambda_flow=0.0),
+    FitVariant("action experts twice as wide, CT weight 0.01", True, lambda_consistency=0.01, expert_scale=2),
 )
+
+
+def select_variants(numbers: Sequence[int] | None) -> tuple[FitVariant, ...]:
+    """The variants numbered `numbers` (1-based, as `graft bench fit --variants` takes them); all when None."""
+    if numbers is None:
+        return VARIANTS
+    bad = [n for n in numbers if not 1 <= n <= len(VARIANTS)]
+    if bad:
+        raise ValueError(f"no fit variant {bad}: choose from 1-{len(VARIANTS)}")
+    return tuple(VARIANTS[n - 1] for n in numbers)
 
 
 def held_out_error(prior: PriorModel, held: DemoDataset, windows: torch.Tensor) -> dict[str, float]:
@@ -75,9 +88,13 @@ def run_fit_benchmark(
     windows = order[:max_eval_windows]
     rows = []
     for variant in variants:
-        variant_cfg = dataclasses.replace(
-            base_model, expert=dataclasses.replace(base_model.expert, fuse_conditioning=variant.fuse_conditioning)
+        expert = dataclasses.replace(
+            base_model.expert,
+            fuse_conditioning=variant.fuse_conditioning,
+            width=base_model.expert.width * variant.expert_scale,
+            mlp_width=base_model.expert.mlp_width * variant.expert_scale,
         )
+        variant_cfg = dataclasses.replace(base_model, expert=expert)
         cfg = PretrainConfig(
             steps=steps,
             warmup_steps=max(1, steps // 5),

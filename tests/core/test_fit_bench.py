@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from graft_core.bench.fit_bench import VARIANTS, format_fit_table, run_fit_benchmark
+from graft_core.bench.fit_bench import VARIANTS, format_fit_table, run_fit_benchmark, select_variants
 from graft_core.synthetic import synthetic_episode
 from tests.tiny_config import tiny_run_config
 
@@ -22,3 +23,10 @@ def test_every_variant_is_scored_at_each_evaluation_step():
     # The variants differ in what they train, so their held-out errors differ after the same steps.
     assert len({round(r["held_mse"], 6) for r in rows if r["step"] == 2}) == len(VARIANTS)
     assert format_fit_table(rows).count("\n") == len(rows) + 1
+
+
+def test_variants_are_chosen_by_number_and_a_wrong_number_is_named():
+    assert select_variants(None) == VARIANTS
+    assert select_variants([3, 1]) == (VARIANTS[2], VARIANTS[0])
+    with pytest.raises(ValueError, match=r"no fit variant \[9\]"):
+        select_variants([9])
