@@ -32,23 +32,23 @@ class PrefixSource(abc.ABC):
 
 
 class FreshPrefix(PrefixSource):
-    """`bf16=True` runs the prefix under bfloat16 autocast (about 1.8x faster on a CPU with bf16 matrix
-    units); the cache uses it when it stores bf16 anyway, so a miss and a later hit of the same frame
-    carry the same precision. Where the hardware has no bf16 math the autocast stays off (it would be
-    ~100x slower there, graft_core.precision) and the prefix runs in float32."""
+    """`bf16=True` gives outputs of bfloat16 precision (cast back to fp32), as the cache stores them, so a
+    miss and a later hit of the same frame carry the same values. The prefix then runs under bf16
+    autocast (about 1.8x faster) on hardware with bf16 math; elsewhere, where the autocast would be
+    ~100x slower (graft_core.precision), in float32 with the outputs rounded to bf16."""
 
     def __init__(
         self, policy: GraftPolicy, frames: FrameStore, device: torch.device | str = "cpu", bf16: bool = False
     ) -> None:
-        self.policy, self.frames, self.device = policy, frames, device
-        self.bf16 = bf16 and bf16_autocast_is_fast(torch.device(device).type)
+        self.policy, self.frames, self.device, self.bf16 = policy, frames, device, bf16
+        self.autocast = bf16 and bf16_autocast_is_fast(torch.device(device).type)
 
     def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
         obs = batch_from_frames(self.frames.get(keys), self.policy.cfg.prefix, self.device)
         device_type = torch.device(self.device).type
-        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.bf16):
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.autocast):
             out = self.policy.encode(obs)
-        return out.to(torch.float32) if self.bf16 else out
+        return out.to(torch.bfloat16).to(torch.float32) if self.bf16 else out
 
 
 class CachedPrefix(PrefixSource):

@@ -132,12 +132,14 @@ def test_state_dict_resumes_exactly():
         torch.testing.assert_close(b.policy.trainable_state_dict()[name], value, atol=1e-6, rtol=0)
 
 
-def test_bf16_cache_computes_misses_in_bf16_close_to_fp32():
+@pytest.mark.parametrize("bf16_hardware", [False, True], ids=["no-bf16-hardware", "bf16-hardware"])
+def test_bf16_cache_computes_misses_in_bf16_close_to_fp32(bf16_hardware, monkeypatch):
+    monkeypatch.setattr("graft_core.prefix_source.bf16_autocast_is_fast", lambda device_type="cpu": bf16_hardware)
     cfg = tiny_run_config("graft")  # default cache: bf16 storage
     learner = _learner(cfg, seed=4)
-    assert learner.prefix_source.fresh.bf16
+    assert learner.prefix_source.fresh.bf16 and learner.prefix_source.fresh.autocast == bf16_hardware
     keys = list(learner.buffers.frames.keys())[:6]
-    first = learner.prefix_source.get(keys)  # all misses, computed under bf16 autocast
+    first = learner.prefix_source.get(keys)  # all misses: bf16 autocast, or fp32 rounded to bf16
     again = learner.prefix_source.get(keys)  # all hits, read back from bf16 slabs
     with torch.no_grad():
         reference = learner.policy.encode(batch_from_frames(learner.buffers.frames.get(keys), cfg.model.prefix))

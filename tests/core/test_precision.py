@@ -11,8 +11,8 @@ import torch
 import graft_core.precision
 from graft_core.demos import demo_dataset
 from graft_core.model.policy import GraftPolicy
-from graft_core.pretrain import PretrainConfig, fresh_prior, train_step
 from graft_core.prefix_source import FreshPrefix
+from graft_core.pretrain import PretrainConfig, fresh_prior, train_step
 from graft_core.replay.frames import FrameStore
 from graft_core.synthetic import synthetic_episode
 from tests.tiny_config import tiny_run_config
@@ -43,7 +43,7 @@ def test_pretraining_autocasts_the_prefix_only_on_bf16_hardware(bf16_hardware):
     assert seen and all(enabled == bf16_hardware for enabled in seen)
 
 
-def test_the_learners_prefix_asks_for_bf16_and_gets_it_only_on_bf16_hardware(bf16_hardware):
+def test_the_learners_prefix_autocasts_only_on_bf16_hardware(bf16_hardware):
     policy = GraftPolicy(tiny_run_config("graft").model)
-    assert FreshPrefix(policy, FrameStore(), bf16=True).bf16 == bf16_hardware
-    assert FreshPrefix(policy, FrameStore(), bf16=False).bf16 is False
+    assert FreshPrefix(policy, FrameStore(), bf16=True).autocast == bf16_hardware
+    assert FreshPrefix(policy, FrameStore(), bf16=False).autocast is False
