@@ -67,6 +67,9 @@ class ExpertConfig:
     # Add the state and time embeddings to every action token too (off: only as their own tokens, as
     # pi0 offers the state; `graft bench fit` compares the two).
     fuse_conditioning: bool = True
+    # Hide the TCP's planar position from the expert (zeroed after standardising), so where the gripper
+    # is over the objects has to be read from the images (`graft bench fit` measures it).
+    hide_tcp_xy: bool = False
     flow_steps: int = 10  # K Euler steps of the flow-matching head
     # Consistency head (Karras/EDM parameterisation, improved consistency training).
     sigma_min: float = 0.002

@@ -17,6 +17,7 @@ BENCHMARKS = (
     ("demo-bc", "console.commands.bench_demo_bc", "offline BC on the adaptation demos: how far they move the prior"),
     ("critic", "console.commands.bench_critic", "fresh critics on a run's replay: what their action gradient says"),
     ("locate", "console.commands.bench_locate", "how precisely the critics' inputs place the task's objects"),
+    ("follow", "console.commands.bench_follow", "does the policy's end effector follow the objects' layout"),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
 )
 

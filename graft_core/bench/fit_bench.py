@@ -35,6 +35,8 @@ class FitVariant:
     lambda_consistency: float
     lambda_flow: float = 1.0
     expert_scale: int = 1  # both heads' action experts this many times as wide (token and MLP width)
+    shift_pixels: int = 4  # random-shift augmentation per view
+    hide_tcp_xy: bool = False  # the experts do not see the TCP's planar position
 
 
 VARIANTS = (
@@ -43,6 +45,8 @@ VARIANTS = (
     FitVariant("state/time added to action tokens, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01),
     FitVariant("state/time added, BC term only", fuse_conditioning=True, lambda_consistency=0.0, lambda_flow=0.0),
     FitVariant("action experts twice as wide, CT weight 0.01", True, lambda_consistency=0.01, expert_scale=2),
+    FitVariant("no random-shift augmentation, CT weight 0.01", True, lambda_consistency=0.01, shift_pixels=0),
+    FitVariant("TCP's planar position hidden from the experts, CT weight 0.01", True, 0.01, hide_tcp_xy=True),
 )
 
 
@@ -93,6 +97,7 @@ def run_fit_benchmark(
             fuse_conditioning=variant.fuse_conditioning,
             width=base_model.expert.width * variant.expert_scale,
             mlp_width=base_model.expert.mlp_width * variant.expert_scale,
+            hide_tcp_xy=variant.hide_tcp_xy,
         )
         variant_cfg = dataclasses.replace(base_model, expert=expert)
         cfg = PretrainConfig(
@@ -100,6 +105,7 @@ def run_fit_benchmark(
             warmup_steps=max(1, steps // 5),
             lambda_consistency=variant.lambda_consistency,
             lambda_flow=variant.lambda_flow,
+            shift_pixels=variant.shift_pixels,
             seed=seed,
             num_threads=num_threads,
         )

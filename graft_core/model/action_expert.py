@@ -92,7 +92,10 @@ class ActionExpert(nn.Module):
         b = state.shape[0]
         cfg = self.cfg
         time_token = self.time_in(sinusoidal_embedding(time, cfg.width))[:, None]  # (B, 1, d_e)
-        state_token = self.state_in(self.state_norm(state))[:, None]  # (B, 1, d_e)
+        state = self.state_norm(state)  # (B, 8): TCP xyz, TCP quaternion wxyz, gripper opening
+        if cfg.hide_tcp_xy:  # the planar TCP position then has to come from the images
+            state = torch.cat([torch.zeros_like(state[:, :2]), state[:, 2:]], dim=1)
+        state_token = self.state_in(state)[:, None]  # (B, 1, d_e)
         parts = [state_token]
         if anchor_tokens is not None:
             parts.append(anchor_tokens)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -183,3 +185,26 @@ def test_state_and_time_reach_every_action_token_without_attention():
     moved_time, _ = expert(prefix, state, None, chunk, time + 1.0)
     assert not torch.allclose(base, moved_state)
     assert not torch.allclose(base, moved_time)
+
+
+@pytest.mark.parametrize("hide", [False, True])
+def test_hiding_the_tcp_xy_makes_the_expert_blind_to_it_and_only_to_it(hide):
+    cfg = tiny_run_config("rl-cp")
+    model = dataclasses.replace(cfg.model, expert=dataclasses.replace(cfg.model.expert, hide_tcp_xy=hide))
+    torch.manual_seed(0)
+    policy = GraftPolicy(model).eval()
+    obs = _obs(cfg, n=2)
+    expert = policy.head.expert
+    prefix = policy.encode(obs)
+    noisy, time = torch.randn(2, 10, 7), torch.full((2,), 0.5)
+
+    def output(state):
+        return expert(prefix, state, None, noisy, time)[0]
+
+    moved_xy, moved_z = obs.state.clone(), obs.state.clone()
+    moved_xy[:, :2] += 0.05
+    moved_z[:, 2] += 0.05
+    with torch.no_grad():
+        base, after_xy, after_z = output(obs.state), output(moved_xy), output(moved_z)
+    assert torch.equal(base, after_xy) == hide
+    assert not torch.equal(base, after_z)
