@@ -69,6 +69,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--expert-mlp-width", type=int, default=expert.mlp_width, help="MLP width of the action experts' layers"
     )
+    parser.add_argument(
+        "--hide-tcp-xy",
+        action="store_true",
+        help="hide the TCP's planar position from the action experts (it must then come from the images)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
         "--export", type=Path, default=None, help="also write the prior here (e.g. graft_core/assets/prior)"
@@ -100,7 +105,10 @@ def command_line(args: argparse.Namespace, positional: tuple[str, ...] = ()) -> 
         if name in ("handler", "command", *positional) or value is None:
             continue
         flag = "--" + name.replace("_", "-")
-        parts += [flag, *map(str, value)] if isinstance(value, list) else [flag, str(value)]
+        if isinstance(value, bool):  # a switch: spelled out only when on
+            parts += [flag] if value else []
+        else:
+            parts += [flag, *map(str, value)] if isinstance(value, list) else [flag, str(value)]
     return shlex.join(parts)
 
 
@@ -154,7 +162,9 @@ def run(args: argparse.Namespace) -> int:
     model_cfg = ModelConfig()
     model_cfg = dataclasses.replace(
         model_cfg,
-        expert=dataclasses.replace(model_cfg.expert, width=args.expert_width, mlp_width=args.expert_mlp_width),
+        expert=dataclasses.replace(
+            model_cfg.expert, width=args.expert_width, mlp_width=args.expert_mlp_width, hide_tcp_xy=args.hide_tcp_xy
+        ),
     )
     demos_dir = args.demos or args.out / "demos"
     records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)
