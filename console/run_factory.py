@@ -31,6 +31,11 @@ DEFAULT_EXECUTE_STEPS = 10
 DEFAULT_TASK = "centrifuge_tube_load"
 
 
+def task_execute_steps(task: str) -> int:
+    """e: how many actions of each chunk the task's actor executes before it replans."""
+    return EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS)
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """What a run is: everything needed to build it again on resume."""
@@ -119,7 +124,7 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
     buffers = replay_from_logs(spec, run_dir, cfg, episodes)
 
     learner = Learner(policy, buffers, cfg)
-    actor = ChunkActor(copy.deepcopy(policy), EXECUTE_STEPS.get(spec.task, DEFAULT_EXECUTE_STEPS), seed=spec.seed)
+    actor = ChunkActor(copy.deepcopy(policy), task_execute_steps(spec.task), seed=spec.seed)
     channel = OverrideChannel()
     human = None
     if spec.simulated_human:

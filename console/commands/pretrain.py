@@ -159,13 +159,8 @@ def run(args: argparse.Namespace) -> int:
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
-    model_cfg = ModelConfig()
-    model_cfg = dataclasses.replace(
-        model_cfg,
-        expert=dataclasses.replace(
-            model_cfg.expert, width=args.expert_width, mlp_width=args.expert_mlp_width, hide_tcp_xy=args.hide_tcp_xy
-        ),
-    )
+    expert = ExpertConfig(width=args.expert_width, mlp_width=args.expert_mlp_width, hide_tcp_xy=args.hide_tcp_xy)
+    model_cfg = ModelConfig(expert=expert)
     demos_dir = args.demos or args.out / "demos"
     records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)
 

@@ -5,8 +5,9 @@ pretraining step (`graft_core.pretrain.train_step`) and, every `eval_every` step
 consistency head's one-step sample (what rl-cp executes) against the demonstrated chunks of the
 held-out episodes: mean squared error over the chunk, and RMS error of x, y, z and the gripper.
 The variants are what decided the pretraining recipe: state and time added to every action token or
-only as their own tokens, the weight of consistency training against the behaviour-cloning term, and
-the action expert's size.
+only as their own tokens, the weight of consistency training against the behaviour-cloning term; and
+those it measured since: the action experts' width, the random-shift augmentation, and hiding the TCP's
+planar position from the experts.
 Dimension legend: W held-out windows, H horizon, A action dim.
 """
 
@@ -44,9 +45,18 @@ VARIANTS = (
     FitVariant("state/time added to action tokens, CT weight 1", fuse_conditioning=True, lambda_consistency=1.0),
     FitVariant("state/time added to action tokens, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01),
     FitVariant("state/time added, BC term only", fuse_conditioning=True, lambda_consistency=0.0, lambda_flow=0.0),
-    FitVariant("action experts twice as wide, CT weight 0.01", True, lambda_consistency=0.01, expert_scale=2),
-    FitVariant("no random-shift augmentation, CT weight 0.01", True, lambda_consistency=0.01, shift_pixels=0),
-    FitVariant("TCP's planar position hidden from the experts, CT weight 0.01", True, 0.01, hide_tcp_xy=True),
+    FitVariant(
+        "action experts twice as wide, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01, expert_scale=2
+    ),
+    FitVariant(
+        "no random-shift augmentation, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01, shift_pixels=0
+    ),
+    FitVariant(
+        "TCP's planar position hidden from the experts, CT weight 0.01",
+        fuse_conditioning=True,
+        lambda_consistency=0.01,
+        hide_tcp_xy=True,
+    ),
 )
 
 
