@@ -70,6 +70,12 @@ class ExpertConfig:
     # Hide the TCP's planar position from the expert (zeroed after standardising), so where the gripper
     # is over the objects has to be read from the images (`graft bench fit` measures it).
     hide_tcp_xy: bool = False
+    # Add a projection of the prefix's pooled context to the state token (and so to every action token):
+    # a path from the images that needs no attention to be learnt first (`graft bench fit` measures it).
+    fuse_context: bool = False
+    # Soft-argmax keypoints per view (a spatial softmax over each view's patch tokens) whose expected
+    # positions are added to the state token: a direct readout of where things are (0: none).
+    keypoints: int = 0
     flow_steps: int = 10  # K Euler steps of the flow-matching head
     # Consistency head (Karras/EDM parameterisation, improved consistency training).
     sigma_min: float = 0.002

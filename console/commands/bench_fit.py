@@ -16,6 +16,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--variants", type=int, nargs="+", default=None, help="variant numbers to run, 1-based (default: all)"
     )
+    parser.add_argument(
+        "--labels",
+        choices=("expert", "executed"),
+        default="expert",
+        help="clone the expert's noiseless actions, as graft pretrain does (default; needed for the layout gain), "
+        "or the executed ones",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
 
@@ -36,7 +43,9 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"graft bench fit: {error}") from error
     train, held = demos[: -args.held_out], demos[-args.held_out :]
     print(f"{args.demos}: {len(train)} episodes to train, {len(held)} held out; {args.steps} steps per variant")
-    rows = run_fit_benchmark(train, held, args.steps, args.eval_every, variants, seed=args.seed)
+    rows = run_fit_benchmark(
+        train, held, args.steps, args.eval_every, variants, seed=args.seed, expert_labels=args.labels == "expert"
+    )
     print(format_fit_table(rows))
     write_figures(args.out, rows)
     return 0

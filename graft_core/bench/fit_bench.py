@@ -7,8 +7,16 @@ held-out episodes: mean squared error over the chunk, and RMS error of x, y, z a
 The variants are what decided the pretraining recipe: state and time added to every action token or
 only as their own tokens, the weight of consistency training against the behaviour-cloning term; and
 those it measured since: the action experts' width, the random-shift augmentation, and hiding the TCP's
-planar position from the experts.
-Dimension legend: W held-out windows, H horizon, A action dim.
+planar position from the experts, the pooled prefix context added to the state token, the learning rate.
+
+Beside the error, the **layout gain** asks whether the clone reads the images at all: at an episode's
+first step the state is the same in every episode and only the objects' layout differs, so across
+episodes the demonstrated first chunks differ by the layout alone. The gain is the least-squares slope
+of the predicted first chunks' planar (x, y) actions on the demonstrated ones, both centred over the
+episodes: 1 when the clone moves as the layout asks, 0 when it makes the same first move whatever the
+layout. It is scored on the held-out episodes and on as many training episodes (fit against
+generalisation).
+Dimension legend: W held-out windows, E episodes, H horizon, A action dim.
 """
 
 from __future__ import annotations
@@ -18,11 +26,13 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from graft_core.checkpoint import PriorModel, prior_config
 from graft_core.config import ModelConfig
 from graft_core.demos import DemoDataset, demo_dataset
+from graft_core.model.tokenizer import tokenize
 from graft_core.pretrain import PretrainConfig, fresh_prior, train_step
 from graft_core.types import EpisodeRecord
 
@@ -38,6 +48,9 @@ class FitVariant:
     expert_scale: int = 1  # both heads' action experts this many times as wide (token and MLP width)
     shift_pixels: int = 4  # random-shift augmentation per view
     hide_tcp_xy: bool = False  # the experts do not see the TCP's planar position
+    fuse_context: bool = False  # the pooled prefix context is added to the experts' state token
+    keypoints: int = 0  # soft-argmax keypoints per view added to the experts' state token
+    lr: float = PretrainConfig.lr
 
 
 VARIANTS = (
@@ -57,6 +70,19 @@ VARIANTS = (
         lambda_consistency=0.01,
         hide_tcp_xy=True,
     ),
+    FitVariant(
+        "pooled prefix context added to the state token, CT weight 0.01",
+        fuse_conditioning=True,
+        lambda_consistency=0.01,
+        fuse_context=True,
+    ),
+    FitVariant(
+        "8 soft-argmax keypoints per view added to the state token, CT weight 0.01",
+        fuse_conditioning=True,
+        lambda_consistency=0.01,
+        keypoints=8,
+    ),
+    FitVariant("learning rate 1e-3, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01, lr=1e-3),
 )
 
 
@@ -82,6 +108,37 @@ def held_out_error(prior: PriorModel, held: DemoDataset, windows: torch.Tensor) 
     return {"mse": float(error.mean()), **{k: float(rms[i]) for k, i in REPORTED_DIMS.items()}}
 
 
+def first_windows(records: Sequence[EpisodeRecord], model_cfg: ModelConfig) -> DemoDataset:
+    """The first window of each episode (E rows): its first observation and the expert's first H actions."""
+    horizon, prefix = model_cfg.expert.horizon, model_cfg.prefix
+    firsts = [r.observations[0] for r in records]
+    labels = [np.asarray(r.expert_actions[:horizon], dtype=np.float32) for r in records]
+    if any(len(chunk) < horizon for chunk in labels):
+        raise ValueError(f"every episode needs at least {horizon} expert actions for the layout gain")
+    tokens, mask = tokenize([str(o["instruction"]) for o in firsts], prefix.vocab_size, prefix.max_text_tokens)
+    return DemoDataset(
+        images={v: torch.from_numpy(np.stack([np.asarray(o["images"][v]) for o in firsts])) for v in prefix.views},
+        states=torch.from_numpy(np.stack([np.asarray(o["state"], dtype=np.float32) for o in firsts])),
+        text_tokens=tokens,
+        text_mask=mask,
+        chunks=torch.from_numpy(np.stack(labels)),  # (E, H, A)
+        num_episodes=len(records),
+    )
+
+
+def layout_gain(prior: PriorModel, firsts: DemoDataset) -> float:
+    """Slope of the predicted first chunks' planar actions on the demonstrated ones, across episodes."""
+    prior.eval()
+    with torch.no_grad():
+        obs, chunks = firsts.batch(torch.arange(firsts.num_windows))
+        sample = prior.consistency_head.sample(prior.prefix(obs), obs.state, None, torch.Generator().manual_seed(0))
+    prior.train()
+    shown = chunks[..., :2].flatten(1)  # (E, H * 2)
+    made = sample.raw[..., :2].flatten(1)
+    shown, made = shown - shown.mean(0), made - made.mean(0)
+    return float((shown * made).sum() / shown.pow(2).sum().clamp_min(1e-12))
+
+
 def run_fit_benchmark(
     train_records: Sequence[EpisodeRecord],
     held_records: Sequence[EpisodeRecord],
@@ -92,12 +149,25 @@ def run_fit_benchmark(
     seed: int = 0,
     num_threads: int = 2,
     model_cfg: ModelConfig | None = None,
+    expert_labels: bool = True,
 ) -> list[dict]:
-    """One row per (variant, evaluation step): held-out errors, train BC term, seconds per step."""
+    """One row per (variant, evaluation step): held-out errors, train BC term, layout gains, seconds per step.
+
+    `expert_labels`: clone the expert's noiseless actions, as `graft pretrain` does, when every episode
+    carries them (the layout gain needs them); otherwise the executed ones."""
     torch.set_num_threads(num_threads)
     base_model = prior_config(model_cfg or ModelConfig())
-    train = demo_dataset(train_records, base_model.prefix, base_model.expert.horizon)
-    held = demo_dataset(held_records, base_model.prefix, base_model.expert.horizon)
+    labels = expert_labels and all(r.expert_actions is not None for r in (*train_records, *held_records))
+    train = demo_dataset(train_records, base_model.prefix, base_model.expert.horizon, labels)
+    held = demo_dataset(held_records, base_model.prefix, base_model.expert.horizon, labels)
+    firsts = (
+        {
+            "held": first_windows(held_records, base_model),
+            "train": first_windows(train_records[: len(held_records)], base_model),
+        }
+        if labels
+        else {}
+    )
     order = torch.randperm(held.num_windows, generator=torch.Generator().manual_seed(seed + 1))
     windows = order[:max_eval_windows]
     rows = []
@@ -108,6 +178,8 @@ def run_fit_benchmark(
             width=base_model.expert.width * variant.expert_scale,
             mlp_width=base_model.expert.mlp_width * variant.expert_scale,
             hide_tcp_xy=variant.hide_tcp_xy,
+            fuse_context=variant.fuse_context,
+            keypoints=variant.keypoints,
         )
         variant_cfg = dataclasses.replace(base_model, expert=expert)
         cfg = PretrainConfig(
@@ -116,6 +188,8 @@ def run_fit_benchmark(
             lambda_consistency=variant.lambda_consistency,
             lambda_flow=variant.lambda_flow,
             shift_pixels=variant.shift_pixels,
+            lr=variant.lr,
+            expert_labels=labels,
             seed=seed,
             num_threads=num_threads,
         )
@@ -132,6 +206,7 @@ def run_fit_benchmark(
                         "step": step + 1,
                         "train_bc": sum(recent) / len(recent),
                         **{f"held_{k}": v for k, v in held_out_error(prior, held, windows).items()},
+                        **{f"gain_{name}": layout_gain(prior, data) for name, data in firsts.items()},
                         "s_per_step": seconds,
                     }
                 )
@@ -139,10 +214,20 @@ def run_fit_benchmark(
 
 
 def format_fit_table(rows: Sequence[dict]) -> str:
-    header = "| variant | step | train BC | held-out MSE | x | y | z | gripper | s/step |\n" + "|---" * 9 + "|"
+    header = (
+        "| variant | step | train BC | held-out MSE | x | y | z | gripper | layout gain (held-out, train) | s/step |\n"
+        + "|---" * 10
+        + "|"
+    )
     lines = [
         f"| {r['variant']} | {r['step']} | {r['train_bc']:.4f} | {r['held_mse']:.4f} | {r['held_x']:.3f} | "
-        f"{r['held_y']:.3f} | {r['held_z']:.3f} | {r['held_gripper']:.3f} | {r['s_per_step']:.2f} |"
+        f"{r['held_y']:.3f} | {r['held_z']:.3f} | {r['held_gripper']:.3f} | {_gains(r)} | {r['s_per_step']:.2f} |"
         for r in rows
     ]
     return "\n".join([header, *lines])
+
+
+def _gains(row: dict) -> str:
+    if "gain_held" not in row:
+        return "n/a (no expert labels)"
+    return f"{row['gain_held']:.2f}, {row['gain_train']:.2f}"

@@ -58,6 +58,32 @@ class ExpertLayer(nn.Module):
         return x, probs
 
 
+class SpatialKeypoints(nn.Module):
+    """Spatial softmax (Levine et al., 2016) over each view's patch tokens: K expected (row, column)
+    positions per view in [-1, 1], projected to the expert width. Where an object sits is then a
+    weighted mean the gradient reaches directly, not an attention pattern to be found first."""
+
+    def __init__(self, views: tuple[str, ...], token_width: int, patches_per_view: int, keypoints: int, width: int):
+        super().__init__()
+        side = round(patches_per_view**0.5)
+        if side * side != patches_per_view:
+            raise ValueError(f"keypoints need a square patch grid, got {patches_per_view} patches per view")
+        self.views = views
+        self.logits = nn.ModuleList(nn.Linear(token_width, keypoints) for _ in views)
+        axis = torch.linspace(-1.0, 1.0, side)
+        grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)  # (P, 2) row, column
+        self.register_buffer("grid", grid, persistent=False)
+        self.out = nn.Linear(len(views) * keypoints * 2, width)
+
+    def forward(self, view_tokens: dict[str, Tensor]) -> Tensor:
+        """view_tokens: view -> (B, P, d) -> (B, d_e)."""
+        positions = []
+        for view, logits in zip(self.views, self.logits, strict=True):
+            weights = logits(view_tokens[view]).softmax(dim=1)  # (B, P, K): a distribution over patches
+            positions.append(torch.einsum("bpk,pc->bkc", weights, self.grid).flatten(1))  # (B, K * 2)
+        return self.out(torch.cat(positions, dim=1))
+
+
 class ActionExpert(nn.Module):
     """Maps (prefix, state, anchor tokens, noisy chunk, time) to a chunk-shaped output (B, H, A)."""
 
@@ -66,6 +92,11 @@ class ActionExpert(nn.Module):
         self.cfg = cfg
         self.state_norm = StateNormalizer(cfg.state_dim)  # fitted by pretraining
         self.state_in = nn.Linear(cfg.state_dim, cfg.width)
+        self.context_in = nn.Linear(prefix.width, cfg.width) if cfg.fuse_context else None
+        self.keypoints = None
+        if cfg.keypoints:
+            patches = prefix.patches_per_view(prefix.views[0])
+            self.keypoints = SpatialKeypoints(prefix.views, prefix.width, patches, cfg.keypoints, cfg.width)
         self.action_in = nn.Linear(cfg.action_dim, cfg.width)
         self.time_in = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
         self.action_pos = nn.Parameter(torch.randn(cfg.horizon, cfg.width) * 0.02)
@@ -96,6 +127,10 @@ class ActionExpert(nn.Module):
         if cfg.hide_tcp_xy:  # the planar TCP position then has to come from the images
             state = torch.cat([torch.zeros_like(state[:, :2]), state[:, 2:]], dim=1)
         state_token = self.state_in(state)[:, None]  # (B, 1, d_e)
+        if self.context_in is not None:
+            state_token = state_token + self.context_in(prefix.context)[:, None]  # context (B, d)
+        if self.keypoints is not None:
+            state_token = state_token + self.keypoints(prefix.view_tokens)[:, None]
         parts = [state_token]
         if anchor_tokens is not None:
             parts.append(anchor_tokens)

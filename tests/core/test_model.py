@@ -208,3 +208,42 @@ def test_hiding_the_tcp_xy_makes_the_expert_blind_to_it_and_only_to_it(hide):
         base, after_xy, after_z = output(obs.state), output(moved_xy), output(moved_z)
     assert torch.equal(base, after_xy) == hide
     assert not torch.equal(base, after_z)
+
+
+@pytest.mark.parametrize("option", [{"fuse_context": True}, {"keypoints": 3}])
+def test_image_readouts_added_to_the_state_token_reach_the_actions_without_attention(option):
+    # With every expert layer's attention output zeroed, a different image still changes the output
+    # through the pooled context or the soft-argmax keypoints, and the default expert has neither path.
+    cfg = tiny_run_config("rl-cp")
+    for enabled in (False, True):
+        expert_cfg = dataclasses.replace(cfg.model.expert, **(option if enabled else {}))
+        torch.manual_seed(0)
+        policy = GraftPolicy(dataclasses.replace(cfg.model, expert=expert_cfg)).eval()
+        expert = policy.head.expert
+        with torch.no_grad():
+            for layer in expert.layers:
+                layer.out.weight.zero_()
+        obs = _obs(cfg, n=2)
+        flipped = dataclasses.replace(obs, images={v: x.flip(1) for v, x in obs.images.items()})
+        noisy, time = torch.randn(2, 10, 7), torch.full((2,), 0.5)
+        with torch.no_grad():
+            base = expert(policy.encode(obs), obs.state, None, noisy, time)[0]
+            moved = expert(policy.encode(flipped), obs.state, None, noisy, time)[0]
+        assert torch.equal(base, moved) != enabled
+
+
+def test_keypoints_are_expected_patch_positions():
+    from graft_core.model.action_expert import SpatialKeypoints
+
+    keypoints = SpatialKeypoints(("side",), token_width=4, patches_per_view=9, keypoints=1, width=2)
+    with torch.no_grad():
+        keypoints.logits[0].weight.zero_()
+        keypoints.logits[0].weight[0, 0] = 100.0  # keypoint 0 picks the patch whose channel 0 is high
+        keypoints.logits[0].bias.zero_()
+        keypoints.out.weight.copy_(torch.eye(2))
+        keypoints.out.bias.zero_()
+    tokens = torch.zeros(1, 9, 4)
+    tokens[0, 5, 0] = 1.0  # row 1, column 2 of the 3x3 grid
+    assert torch.allclose(keypoints({"side": tokens}), torch.tensor([[0.0, 1.0]]), atol=1e-4)
+    with pytest.raises(ValueError, match="square patch grid"):
+        SpatialKeypoints(("side",), token_width=4, patches_per_view=8, keypoints=1, width=2)
