@@ -76,6 +76,8 @@ class ExpertConfig:
     # Soft-argmax keypoints per view (a spatial softmax over each view's patch tokens) whose expected
     # positions are added to the state token: a direct readout of where things are (0: none).
     keypoints: int = 0
+    # Steps ahead at which pretraining's lookahead objective predicts the TCP's planar position.
+    lookahead_steps: tuple[int, ...] = (10, 20, 30)
     flow_steps: int = 10  # K Euler steps of the flow-matching head
     # Consistency head (Karras/EDM parameterisation, improved consistency training).
     sigma_min: float = 0.002

@@ -35,10 +35,17 @@ class DemoDataset:
     text_mask: Tensor  # (W, T_text) bool
     chunks: Tensor  # (W, H, A) float32 action labels a_{j:j+H-1} (executed, or the expert's clean ones)
     num_episodes: int
+    # (W, S_l, 2) float32: the TCP's planar position S_l given steps after the window's start frame
+    # (the episode's last frame when it ends sooner), minus its position there; m. S_l may be 0.
+    lookahead: Tensor | None = None
 
     @property
     def num_windows(self) -> int:
         return int(self.chunks.shape[0])
+
+    def lookahead_scale(self) -> Tensor:
+        """(S_l, 2) standard deviation of `lookahead` over the windows (floor 1 mm): the objective's units."""
+        return self.lookahead.std(dim=0).clamp_min(1e-3)
 
     def batch(self, windows: Tensor) -> tuple[ObsBatch, Tensor]:
         """Observations (B rows) and action chunks (B, H, A) of window indices (B,)."""
@@ -52,21 +59,27 @@ class DemoDataset:
 
 
 def demo_dataset(
-    records: Sequence[EpisodeRecord], cfg: PrefixConfig, horizon: int, expert_labels: bool = False
+    records: Sequence[EpisodeRecord],
+    cfg: PrefixConfig,
+    horizon: int,
+    expert_labels: bool = False,
+    lookahead_steps: Sequence[int] = (),
 ) -> DemoDataset:
     """Stack the start frame and chunk of every window of `records` (images must match cfg.image_size);
-    `expert_labels`: chunks of the expert's noiseless actions instead of the executed ones."""
+    `expert_labels`: chunks of the expert's noiseless actions instead of the executed ones;
+    `lookahead_steps`: also where the TCP is that many steps later (`DemoDataset.lookahead`)."""
     if not records:
         raise ValueError("pretraining needs at least one demonstration episode")
     size = cfg.image_size
     images: dict[str, list[np.ndarray]] = {v: [] for v in cfg.views}
-    states, instructions, chunks = [], [], []
+    states, instructions, chunks, lookahead = [], [], [], []
     for record in records:
         if expert_labels:
             if record.expert_actions is None:
                 raise ValueError(f"episode {record.episode_id!r} has no expert action labels (not a scripted demo?)")
             record = dataclasses.replace(record, actions=record.expert_actions)  # clone the clean labels
         windows = episode_windows(record, horizon)
+        tcp_xy = np.stack([np.asarray(o["state"], dtype=np.float32)[:2] for o in record.observations])  # (T + 1, 2)
         for window in windows:
             _, step = window.obs_key
             obs = record.observations[step]
@@ -81,6 +94,8 @@ def demo_dataset(
             states.append(np.asarray(obs["state"], dtype=np.float32))
             instructions.append(str(obs["instruction"]))
             chunks.append(window.actions)
+            ahead = [tcp_xy[min(step + k, len(tcp_xy) - 1)] - tcp_xy[step] for k in lookahead_steps]
+            lookahead.append(np.asarray(ahead, dtype=np.float32).reshape(len(lookahead_steps), 2))
     if not chunks:
         raise ValueError(f"no {horizon}-step windows in {len(records)} episodes (all shorter than the horizon?)")
     tokens, mask = tokenize(instructions, cfg.vocab_size, cfg.max_text_tokens)
@@ -91,4 +106,5 @@ def demo_dataset(
         text_mask=mask,
         chunks=torch.from_numpy(np.stack(chunks).astype(np.float32)),
         num_episodes=len(records),
+        lookahead=torch.from_numpy(np.stack(lookahead)),
     )

@@ -76,6 +76,10 @@ class PretrainConfig:
     # large gradients slowed the BC fit about threefold (`graft bench fit`, docs/pretraining.md).
     lambda_consistency: float = 0.01  # consistency-training loss of the consistency head
     lambda_bc: float = 1.0  # MSE of the one-step consistency sample to the demonstrated chunk
+    # Weight of the lookahead objective: both experts' keypoints (ExpertConfig.keypoints) predict where
+    # the TCP will be in the plane ExpertConfig.lookahead_steps ahead, MSE in standardised units. The
+    # layout decides that on every window, while the actions show it only on the reach (0: off).
+    lambda_lookahead: float = 0.0
     anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
     shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
     # Clone the expert's noiseless action at each state (EpisodeRecord.expert_actions, DART) instead of
@@ -136,8 +140,10 @@ def bc_losses(
     use_anchors: bool,
     cfg: PretrainConfig,
     generator: torch.Generator,
+    lookahead: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
-    """The pretraining objective of one batch; chunks (B, H, A). The prefix runs with gradients."""
+    """The pretraining objective of one batch; chunks (B, H, A), lookahead (B, S_l, 2) standardised
+    (needed when cfg.lambda_lookahead > 0). The prefix runs with gradients."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_prefix and bf16_autocast_is_fast("cpu")):
         prefix = prior.prefix(obs)
     prefix = prefix.to(torch.float32)
@@ -148,6 +154,15 @@ def bc_losses(
     bc = (sample.raw - chunks).pow(2).mean()  # raw, not clamped: no gradient lost at the bounds
     loss = cfg.lambda_flow * flow + cfg.lambda_consistency * consistency + cfg.lambda_bc * bc
     info = {"loss": float(loss.detach()), "bc": float(bc.detach()), **flow_info, **cm_info}
+    if cfg.lambda_lookahead > 0:
+        if lookahead is None:
+            raise ValueError("the lookahead objective needs the windows' lookahead targets")
+        ahead = sum(
+            (head.expert.lookahead(prefix, obs.state) - lookahead).pow(2).mean()
+            for head in (prior.flow_head, prior.consistency_head)
+        )
+        loss = loss + cfg.lambda_lookahead * ahead
+        info.update(loss=float(loss.detach()), lookahead=float(ahead.detach()) / 2)
     return loss, info
 
 
@@ -166,7 +181,10 @@ def train_step(
     obs, chunks = dataset.batch(windows)
     obs = augment(obs, cfg.shift_pixels, generator)
     use_anchors = bool(torch.rand((), generator=generator) < cfg.anchor_prob)
-    loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator)
+    lookahead = None
+    if cfg.lambda_lookahead > 0:
+        lookahead = dataset.lookahead[windows] / dataset.lookahead_scale()  # (B, S_l, 2)
+    loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator, lookahead)
     if not torch.isfinite(loss):
         raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}: {info}")
     optimizer.zero_grad(set_to_none=True)
@@ -285,7 +303,9 @@ def pretrain(
     out_dir = Path(out_dir)
     torch.set_num_threads(cfg.num_threads)
     model_cfg = prior_config(model_cfg)
-    dataset = demo_dataset(records, model_cfg.prefix, model_cfg.expert.horizon, cfg.expert_labels)
+    dataset = demo_dataset(
+        records, model_cfg.prefix, model_cfg.expert.horizon, cfg.expert_labels, model_cfg.expert.lookahead_steps
+    )
     run_meta = {
         **(meta or {}),
         "pretrain": dataclasses.asdict(cfg),

@@ -28,3 +28,9 @@ def test_bench_learner_defaults_match_the_paper_setup():
     args = build_parser().parse_args(["bench", "learner"])
     assert args.batch_size == 64 and args.threads == 2
     assert callable(args.handler)
+
+
+def test_pretrain_refuses_the_lookahead_objective_without_keypoints(tmp_path):
+    with pytest.raises(SystemExit, match="--lookahead-weight needs --keypoints"):
+        main(["pretrain", "--out", str(tmp_path / "run"), "--lookahead-weight", "1"])
+    assert not (tmp_path / "run").exists()  # refused before any demonstration is recorded

@@ -74,6 +74,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="hide the TCP's planar position from the action experts (it must then come from the images)",
     )
+    parser.add_argument(
+        "--fuse-context",
+        action="store_true",
+        help="add the prefix's pooled context to the action experts' state token",
+    )
+    parser.add_argument(
+        "--keypoints",
+        type=int,
+        default=expert.keypoints,
+        help="soft-argmax keypoints per view added to the action experts' state token (0: none)",
+    )
+    parser.add_argument(
+        "--lookahead-weight",
+        type=float,
+        default=defaults.lambda_lookahead,
+        help="weight of the objective that has the keypoints predict the TCP's planar position ahead (0: off)",
+    )
+    parser.add_argument(
+        "--shift-pixels", type=int, default=defaults.shift_pixels, help="random-shift augmentation per view, pixels"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
         "--export", type=Path, default=None, help="also write the prior here (e.g. graft_core/assets/prior)"
@@ -159,7 +179,15 @@ def run(args: argparse.Namespace) -> int:
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
-    expert = ExpertConfig(width=args.expert_width, mlp_width=args.expert_mlp_width, hide_tcp_xy=args.hide_tcp_xy)
+    if args.lookahead_weight > 0 and args.keypoints < 1:
+        raise SystemExit("graft pretrain: --lookahead-weight needs --keypoints N (the objective reads the keypoints)")
+    expert = ExpertConfig(
+        width=args.expert_width,
+        mlp_width=args.expert_mlp_width,
+        hide_tcp_xy=args.hide_tcp_xy,
+        fuse_context=args.fuse_context,
+        keypoints=args.keypoints,
+    )
     model_cfg = ModelConfig(expert=expert)
     demos_dir = args.demos or args.out / "demos"
     records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)
@@ -172,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         keep_checkpoints=args.keep_checkpoints,
         expert_labels=args.labels == "expert",
+        lambda_lookahead=args.lookahead_weight,
+        shift_pixels=args.shift_pixels,
         fit_state_norm=args.state_norm == "fit",
         seed=args.seed,
     )

@@ -50,6 +50,7 @@ class FitVariant:
     hide_tcp_xy: bool = False  # the experts do not see the TCP's planar position
     fuse_context: bool = False  # the pooled prefix context is added to the experts' state token
     keypoints: int = 0  # soft-argmax keypoints per view added to the experts' state token
+    lambda_lookahead: float = 0.0  # weight of the keypoints' lookahead objective
     lr: float = PretrainConfig.lr
 
 
@@ -83,6 +84,23 @@ VARIANTS = (
         keypoints=8,
     ),
     FitVariant("learning rate 1e-3, CT weight 0.01", fuse_conditioning=True, lambda_consistency=0.01, lr=1e-3),
+    FitVariant(
+        "8 keypoints per view, no random shift, learning rate 1e-3, CT weight 0.01",
+        fuse_conditioning=True,
+        lambda_consistency=0.01,
+        keypoints=8,
+        shift_pixels=0,
+        lr=1e-3,
+    ),
+    FitVariant(
+        "8 keypoints per view with the lookahead objective, no random shift, learning rate 1e-3, CT weight 0.01",
+        fuse_conditioning=True,
+        lambda_consistency=0.01,
+        keypoints=8,
+        shift_pixels=0,
+        lr=1e-3,
+        lambda_lookahead=1.0,
+    ),
 )
 
 
@@ -158,7 +176,8 @@ def run_fit_benchmark(
     torch.set_num_threads(num_threads)
     base_model = prior_config(model_cfg or ModelConfig())
     labels = expert_labels and all(r.expert_actions is not None for r in (*train_records, *held_records))
-    train = demo_dataset(train_records, base_model.prefix, base_model.expert.horizon, labels)
+    steps_ahead = base_model.expert.lookahead_steps
+    train = demo_dataset(train_records, base_model.prefix, base_model.expert.horizon, labels, steps_ahead)
     held = demo_dataset(held_records, base_model.prefix, base_model.expert.horizon, labels)
     firsts = (
         {
@@ -189,6 +208,7 @@ def run_fit_benchmark(
             lambda_flow=variant.lambda_flow,
             shift_pixels=variant.shift_pixels,
             lr=variant.lr,
+            lambda_lookahead=variant.lambda_lookahead,
             expert_labels=labels,
             seed=seed,
             num_threads=num_threads,

@@ -75,13 +75,17 @@ class SpatialKeypoints(nn.Module):
         self.register_buffer("grid", grid, persistent=False)
         self.out = nn.Linear(len(views) * keypoints * 2, width)
 
-    def forward(self, view_tokens: dict[str, Tensor]) -> Tensor:
-        """view_tokens: view -> (B, P, d) -> (B, d_e)."""
+    def positions(self, view_tokens: dict[str, Tensor]) -> Tensor:
+        """view_tokens: view -> (B, P, d) -> expected keypoint positions (B, V * K * 2)."""
         positions = []
         for view, logits in zip(self.views, self.logits, strict=True):
             weights = logits(view_tokens[view]).softmax(dim=1)  # (B, P, K): a distribution over patches
             positions.append(torch.einsum("bpk,pc->bkc", weights, self.grid).flatten(1))  # (B, K * 2)
-        return self.out(torch.cat(positions, dim=1))
+        return torch.cat(positions, dim=1)
+
+    def forward(self, view_tokens: dict[str, Tensor]) -> Tensor:
+        """view_tokens: view -> (B, P, d) -> (B, d_e)."""
+        return self.out(self.positions(view_tokens))
 
 
 class ActionExpert(nn.Module):
@@ -97,6 +101,9 @@ class ActionExpert(nn.Module):
         if cfg.keypoints:
             patches = prefix.patches_per_view(prefix.views[0])
             self.keypoints = SpatialKeypoints(prefix.views, prefix.width, patches, cfg.keypoints, cfg.width)
+            # Pretraining's lookahead objective reads the keypoints and the state through this MLP (B, S_l * 2).
+            inputs = len(prefix.views) * cfg.keypoints * 2 + cfg.state_dim
+            self.lookahead_out = MLP(inputs, cfg.width, out_dim=len(cfg.lookahead_steps) * 2)
         self.action_in = nn.Linear(cfg.action_dim, cfg.width)
         self.time_in = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
         self.action_pos = nn.Parameter(torch.randn(cfg.horizon, cfg.width) * 0.02)
@@ -105,6 +112,17 @@ class ActionExpert(nn.Module):
         )
         self.final_norm = RMSNorm(cfg.width)
         self.action_out = nn.Linear(cfg.width, cfg.action_dim)
+
+    def lookahead(self, prefix: PrefixOutput, state: Tensor) -> Tensor:
+        """Where the TCP will be, in the plane, `cfg.lookahead_steps` ahead: (B, S_l, 2), standardised units.
+
+        Read from the keypoints and the state only, so this objective trains the keypoints to find what
+        the gripper is heading for (the layout), on every window, not only where the actions show it.
+        """
+        if self.keypoints is None:
+            raise ValueError("the lookahead objective needs keypoints (ExpertConfig.keypoints > 0)")
+        inputs = torch.cat([self.keypoints.positions(prefix.view_tokens), self.state_norm(state)], dim=1)
+        return self.lookahead_out(inputs).unflatten(1, (len(self.cfg.lookahead_steps), 2))
 
     def forward(
         self,

@@ -165,3 +165,36 @@ def test_learning_rate_warms_up_then_decays():
     assert learning_rate(9, cfg) == pytest.approx(1.0)
     assert learning_rate(100, cfg) == pytest.approx(0.1)
     assert learning_rate(50, cfg) < learning_rate(20, cfg)
+
+
+def test_demo_dataset_lookahead_is_the_tcp_planar_displacement_clamped_at_the_episode_end(model_cfg):
+    record = _records(model_cfg, episodes=1, length=12)[0]
+    dataset = demo_dataset([record], model_cfg.prefix, horizon=4, lookahead_steps=(2, 20))
+    xy = np.stack([o["state"][:2] for o in record.observations])  # (13, 2)
+    assert dataset.lookahead.shape == (dataset.num_windows, 2, 2)
+    for j in range(dataset.num_windows):
+        assert np.allclose(dataset.lookahead[j, 0].numpy(), xy[min(j + 2, 12)] - xy[j])
+        assert np.allclose(dataset.lookahead[j, 1].numpy(), xy[12] - xy[j])  # 20 steps ahead is past the end
+    assert (dataset.lookahead_scale() >= 1e-3).all()
+
+
+def test_the_lookahead_objective_trains_the_keypoints_of_both_experts(model_cfg, tmp_path):
+    expert = dataclasses.replace(model_cfg.expert, keypoints=2)
+    with_keypoints = dataclasses.replace(model_cfg, expert=expert)
+    terms = []
+    result = pretrain(
+        _records(model_cfg),
+        with_keypoints,
+        _cfg(steps=3, checkpoint_every=100, lambda_lookahead=1.0),
+        tmp_path,
+        progress=lambda step, info: terms.append(info["lookahead"]),
+    )
+    assert len(terms) == 3 and all(np.isfinite(terms)) and terms[0] > 0
+    # Only this objective reads `lookahead_out`: it moved from its initial weights in both experts.
+    cfg = _cfg(steps=1, checkpoint_every=100, lambda_lookahead=1.0, lr=0.0)
+    initial = pretrain(_records(model_cfg), with_keypoints, cfg, tmp_path / "initial").prior
+    for name in ("flow_head", "consistency_head"):
+        trained, fresh = getattr(result.prior, name).expert, getattr(initial, name).expert
+        assert not torch.equal(trained.lookahead_out.down.weight, fresh.lookahead_out.down.weight)
+    with pytest.raises(ValueError, match="needs keypoints"):
+        pretrain(_records(model_cfg), model_cfg, _cfg(steps=1, lambda_lookahead=1.0), tmp_path / "none")
