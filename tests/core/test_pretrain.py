@@ -116,12 +116,19 @@ def test_pretraining_fits_the_state_statistics_of_its_demonstrations(model_cfg, 
     assert torch.equal(policy.head.expert.state_norm.std, result.prior.consistency_head.expert.state_norm.std)
 
 
-def test_the_written_prior_builds_every_method(model_cfg, tmp_path):
-    result = pretrain(_records(model_cfg), model_cfg, _cfg(steps=2), tmp_path, meta={"command": "graft pretrain"})
+@pytest.mark.parametrize("keypoints", [0, 2])
+def test_the_written_prior_builds_every_method(model_cfg, tmp_path, keypoints):
+    model_cfg = dataclasses.replace(model_cfg, expert=dataclasses.replace(model_cfg.expert, keypoints=keypoints))
+    cfg = _cfg(steps=2, lambda_lookahead=1.0 if keypoints else 0.0)
+    result = pretrain(_records(model_cfg), model_cfg, cfg, tmp_path, meta={"command": "graft pretrain"})
     assert load_prior(result.prior_dir).cfg.anchors.enabled
     for method in ("rl-fm", "rl-cp", "graft-union", "graft"):
         policy = policy_from_prior(result.prior_dir, method)
         assert torch.equal(policy.prefix.patch_embed.weight, result.prior.prefix.patch_embed.weight)
+        assert (policy.head.expert.keypoints is not None) == bool(keypoints)
+        if keypoints:  # the keypoints the prior learnt are the ones the method starts from
+            head = result.prior.flow_head if method == "rl-fm" else result.prior.consistency_head
+            assert torch.equal(policy.head.expert.keypoints.out.weight, head.expert.keypoints.out.weight)
 
 
 def test_demo_dataset_pads_the_tail_of_a_terminated_episode(model_cfg):
