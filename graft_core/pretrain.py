@@ -5,6 +5,7 @@ during adaptation):
 
     L = lambda_flow * L_FM(flow head) + lambda_consistency * L_CT(consistency head)
         + lambda_bc * || f(sigma_max w, sigma_max) - a ||^2   (one-step consistency sample)
+        + lambda_lookahead * sum over both experts || lookahead(keypoints, state) - d ||^2   (optional)
 
 How each head is initialised for the four methods:
 - the flow head (rl-fm) learns flow matching without anchor tokens, as rl-fm runs without anchors;
@@ -14,11 +15,16 @@ How each head is initialised for the four methods:
   not grounded here; proposal supervision is the adaptation phase's job.
 
 Data: scripted demonstrations of every task, recorded by the CLI (graft_core never imports sim)
-with objects randomised only within +-10 mm, while adaptation and evaluation randomise within
-+-30 mm (the paper's protocol). The prior thus learns the task structure, the instructions and the
-approach motions, but not the precise, position-dependent corrections the outer two thirds of the
-range need: its success there lands well below the expert's, which leaves online adaptation room to
-show. docs/pretraining.md gives the command and seed of the shipped prior.
+with objects randomised only within +-20 mm, while adaptation and evaluation randomise within
++-30 mm (the paper's protocol): the outer band needs corrections the prior has only extrapolated, so
+its success there lands below the expert's, which leaves online adaptation room to show.
+docs/pretraining.md gives the command and seed of the shipped prior.
+
+Reading the layout: behaviour cloning alone learns the tasks' mean trajectories from the state and
+not where the objects are (the layout decides only the reach, a few per cent of the loss). With
+`ExpertConfig.keypoints` and `lambda_lookahead`, both experts' soft-argmax keypoints also predict
+where the TCP will be in the plane 10/20/30 steps ahead, which the layout decides on every window
+(`graft bench fit`'s layout gain, docs/pretraining.md).
 
 Augmentation: a random shift of up to `shift_pixels` per view (DrQ-style pad-and-crop), cheap and
 known to help behaviour cloning from pixels generalise over small object displacements.
