@@ -191,8 +191,8 @@ class PriorModel(nn.Module):
         self.anchors = ViewAnchors(cfg.anchors, self.prefix.views, self.prefix.width, cfg.expert.width)
         flow_cfg = dataclasses.replace(cfg.expert, head="flow")
         cm_cfg = dataclasses.replace(cfg.expert, head="consistency")
-        self.flow_head = FlowMatchingHead(flow_cfg, ActionExpert(flow_cfg, self.prefix))
-        self.consistency_head = ConsistencyHead(cm_cfg, ActionExpert(cm_cfg, self.prefix))
+        self.flow_head = FlowMatchingHead(flow_cfg, ActionExpert(flow_cfg, self.prefix, with_lookahead=True))
+        self.consistency_head = ConsistencyHead(cm_cfg, ActionExpert(cm_cfg, self.prefix, with_lookahead=True))
 
 
 def prior_config(model_cfg: ModelConfig) -> ModelConfig:
@@ -227,10 +227,13 @@ def method_model_config(prior_cfg: ModelConfig, method: str) -> ModelConfig:
 
 
 def policy_state_from_prior(prior_state: dict[str, Tensor], cfg: ModelConfig) -> dict[str, Tensor]:
-    """Rename a prior's tensors to a GraftPolicy's: the method's head becomes `head.*`."""
+    """Rename a prior's tensors to a GraftPolicy's: the method's head becomes `head.*`; the lookahead
+    MLP, which only pretraining uses, stays behind."""
     head_prefix = "flow_head." if cfg.expert.head == "flow" else "consistency_head."
     state = {}
     for name, tensor in prior_state.items():
+        if ".expert.lookahead_out." in name:
+            continue
         if name.startswith("prefix."):
             state[name] = tensor
         elif name.startswith("anchors.") and cfg.anchors.enabled:

@@ -35,8 +35,9 @@ class DemoDataset:
     text_mask: Tensor  # (W, T_text) bool
     chunks: Tensor  # (W, H, A) float32 action labels a_{j:j+H-1} (executed, or the expert's clean ones)
     num_episodes: int
-    # (W, S_l, 2) float32: the TCP's planar position S_l given steps after the window's start frame
-    # (the episode's last frame when it ends sooner), minus its position there; m. S_l may be 0.
+    # (W, S_l, 2) float32, metres: for each of the S_l offsets in `lookahead_steps`, the TCP's (x, y)
+    # that many steps after the window's start frame (the episode's last frame if it ends sooner) minus
+    # its (x, y) at the start frame. None when the dataset was built without lookahead steps.
     lookahead: Tensor | None = None
 
     @property
@@ -44,8 +45,9 @@ class DemoDataset:
         return int(self.chunks.shape[0])
 
     def lookahead_scale(self) -> Tensor:
-        """(S_l, 2) standard deviation of `lookahead` over the windows (floor 1 mm): the objective's units."""
-        return self.lookahead.std(dim=0).clamp_min(1e-3)
+        """(S_l, 2) standard deviation of `lookahead` over the windows (floor 1 mm; 1 m for a single
+        window): the lookahead objective's units."""
+        return self.lookahead.std(dim=0).nan_to_num(1.0).clamp_min(1e-3)
 
     def batch(self, windows: Tensor) -> tuple[ObsBatch, Tensor]:
         """Observations (B rows) and action chunks (B, H, A) of window indices (B,)."""
@@ -106,5 +108,5 @@ def demo_dataset(
         text_mask=mask,
         chunks=torch.from_numpy(np.stack(chunks).astype(np.float32)),
         num_episodes=len(records),
-        lookahead=torch.from_numpy(np.stack(lookahead)),
+        lookahead=torch.from_numpy(np.stack(lookahead)) if lookahead_steps else None,
     )

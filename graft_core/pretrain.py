@@ -52,6 +52,8 @@ from graft_core.checkpoint import (
     CheckpointError,
     PriorModel,
     load_state_checked,
+    model_config_from_dict,
+    model_config_to_dict,
     prior_config,
     read_checkpoint,
     save_prior,
@@ -189,6 +191,8 @@ def train_step(
     use_anchors = bool(torch.rand((), generator=generator) < cfg.anchor_prob)
     lookahead = None
     if cfg.lambda_lookahead > 0:
+        if dataset.lookahead is None:
+            raise ValueError("the lookahead objective needs a dataset built with lookahead_steps")
         lookahead = dataset.lookahead[windows] / dataset.lookahead_scale()  # (B, S_l, 2)
     loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator, lookahead)
     if not torch.isfinite(loss):
@@ -257,6 +261,18 @@ def _save_resumable(
     return final
 
 
+def _with_defaults(meta: dict) -> dict:
+    """A checkpoint's settings with the fields its (older) version did not have at their defaults, which
+    are what it ran with; settings this version does not know are left as saved, so they differ."""
+    meta = dict(meta)
+    try:
+        meta["pretrain"] = dataclasses.asdict(PretrainConfig(**meta["pretrain"]))
+        meta["model"] = model_config_to_dict(model_config_from_dict(meta["model"]))
+    except (KeyError, TypeError, ValueError):
+        return meta
+    return json.loads(json.dumps(meta))  # as the run's own settings read back from JSON
+
+
 def _resume(
     directory: Path,
     prior: PriorModel,
@@ -266,7 +282,7 @@ def _resume(
 ) -> tuple[int, float | None]:
     """Restore weights, optimizer and generator; returns the step and the loss it was saved at."""
     state, _, config = read_checkpoint(directory)
-    saved = config.get("meta", {})
+    saved = _with_defaults(config.get("meta", {}))
     for key in ("pretrain", "model", "data"):
         if saved.get(key) != run_meta[key]:
             raise CheckpointError(
@@ -307,6 +323,8 @@ def pretrain(
     is called after every step with the step count and that step's losses."""
     started = time.perf_counter()
     out_dir = Path(out_dir)
+    if cfg.lambda_lookahead > 0 and model_cfg.expert.keypoints < 1:
+        raise ValueError("the lookahead objective needs keypoints (ExpertConfig.keypoints > 0)")
     torch.set_num_threads(cfg.num_threads)
     model_cfg = prior_config(model_cfg)
     dataset = demo_dataset(

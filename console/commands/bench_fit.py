@@ -42,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise SystemExit(f"graft bench fit: {error}") from error
     train, held = demos[: -args.held_out], demos[-args.held_out :]
+    if args.labels == "expert" and any(r.expert_actions is None for r in demos):
+        print("some demonstrations carry no expert labels: cloning the executed actions, no layout gain")
     print(f"{args.demos}: {len(train)} episodes to train, {len(held)} held out; {args.steps} steps per variant")
     rows = run_fit_benchmark(
         train, held, args.steps, args.eval_every, variants, seed=args.seed, expert_labels=args.labels == "expert"

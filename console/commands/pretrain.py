@@ -179,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
+    if args.keypoints < 0 or args.lookahead_weight < 0:
+        raise SystemExit("graft pretrain: --keypoints and --lookahead-weight must not be negative")
     if args.lookahead_weight > 0 and args.keypoints < 1:
         raise SystemExit("graft pretrain: --lookahead-weight needs --keypoints N (the objective reads the keypoints)")
     expert = ExpertConfig(
@@ -221,7 +223,10 @@ def run(args: argparse.Namespace) -> int:
 
     def progress(step: int, info: dict[str, float]) -> None:
         bar.update(step - bar.n)  # the first call after a resume jumps to the resumed step
-        bar.set_postfix(loss=f"{info['loss']:.3f}", fm=f"{info['fm/loss']:.3f}", bc=f"{info['bc']:.4f}")
+        figures = {"loss": f"{info['loss']:.3f}", "fm": f"{info['fm/loss']:.3f}", "bc": f"{info['bc']:.4f}"}
+        if "lookahead" in info:
+            figures["ahead"] = f"{info['lookahead']:.3f}"
+        bar.set_postfix(figures)
 
     result = pretrain(records, model_cfg, cfg, args.out, meta=meta, progress=progress)
     bar.close()

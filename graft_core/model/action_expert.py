@@ -91,19 +91,23 @@ class SpatialKeypoints(nn.Module):
 class ActionExpert(nn.Module):
     """Maps (prefix, state, anchor tokens, noisy chunk, time) to a chunk-shaped output (B, H, A)."""
 
-    def __init__(self, cfg: ExpertConfig, prefix: PrefixEncoder) -> None:
+    def __init__(self, cfg: ExpertConfig, prefix: PrefixEncoder, with_lookahead: bool = False) -> None:
+        """`with_lookahead`: also build the MLP of pretraining's lookahead objective (a prior's experts with
+        keypoints have it; a method's policy does not: it is not used to act)."""
         super().__init__()
         self.cfg = cfg
         self.state_norm = StateNormalizer(cfg.state_dim)  # fitted by pretraining
         self.state_in = nn.Linear(cfg.state_dim, cfg.width)
         self.context_in = nn.Linear(prefix.width, cfg.width) if cfg.fuse_context else None
-        self.keypoints = None
+        self.keypoints, self.lookahead_out = None, None
         if cfg.keypoints:
-            patches = prefix.patches_per_view(prefix.views[0])
-            self.keypoints = SpatialKeypoints(prefix.views, prefix.width, patches, cfg.keypoints, cfg.width)
-            # Pretraining's lookahead objective reads the keypoints and the state through this MLP (B, S_l * 2).
-            inputs = len(prefix.views) * cfg.keypoints * 2 + cfg.state_dim
-            self.lookahead_out = MLP(inputs, cfg.width, out_dim=len(cfg.lookahead_steps) * 2)
+            patches = {prefix.patches_per_view(v) for v in prefix.views}
+            if len(patches) != 1:
+                raise ValueError(f"keypoints need the same patch grid in every view, got {sorted(patches)} patches")
+            self.keypoints = SpatialKeypoints(prefix.views, prefix.width, patches.pop(), cfg.keypoints, cfg.width)
+            if with_lookahead:  # reads the keypoints and the state: (B, S_l * 2)
+                inputs = len(prefix.views) * cfg.keypoints * 2 + cfg.state_dim
+                self.lookahead_out = MLP(inputs, cfg.width, out_dim=len(cfg.lookahead_steps) * 2)
         self.action_in = nn.Linear(cfg.action_dim, cfg.width)
         self.time_in = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
         self.action_pos = nn.Parameter(torch.randn(cfg.horizon, cfg.width) * 0.02)
@@ -113,15 +117,25 @@ class ActionExpert(nn.Module):
         self.final_norm = RMSNorm(cfg.width)
         self.action_out = nn.Linear(cfg.width, cfg.action_dim)
 
+    def expert_state(self, state: Tensor) -> Tensor:
+        """(B, 8) raw state -> what the expert reads: standardised, the TCP's planar position zeroed if hidden."""
+        state = self.state_norm(state)  # TCP xyz, TCP quaternion wxyz, gripper opening
+        if self.cfg.hide_tcp_xy:  # the planar TCP position then has to come from the images
+            state = torch.cat([torch.zeros_like(state[:, :2]), state[:, 2:]], dim=1)
+        return state
+
     def lookahead(self, prefix: PrefixOutput, state: Tensor) -> Tensor:
-        """Where the TCP will be, in the plane, `cfg.lookahead_steps` ahead: (B, S_l, 2), standardised units.
+        """The TCP's planar displacement `cfg.lookahead_steps` ahead, in units of the targets' standard
+        deviation: (B, S_l, 2).
 
         Read from the keypoints and the state only, so this objective trains the keypoints to find what
         the gripper is heading for (the layout), on every window, not only where the actions show it.
         """
         if self.keypoints is None:
             raise ValueError("the lookahead objective needs keypoints (ExpertConfig.keypoints > 0)")
-        inputs = torch.cat([self.keypoints.positions(prefix.view_tokens), self.state_norm(state)], dim=1)
+        if self.lookahead_out is None:
+            raise ValueError("this expert has no lookahead MLP (only a prior's experts build one)")
+        inputs = torch.cat([self.keypoints.positions(prefix.view_tokens), self.expert_state(state)], dim=1)
         return self.lookahead_out(inputs).unflatten(1, (len(self.cfg.lookahead_steps), 2))
 
     def forward(
@@ -141,9 +155,7 @@ class ActionExpert(nn.Module):
         b = state.shape[0]
         cfg = self.cfg
         time_token = self.time_in(sinusoidal_embedding(time, cfg.width))[:, None]  # (B, 1, d_e)
-        state = self.state_norm(state)  # (B, 8): TCP xyz, TCP quaternion wxyz, gripper opening
-        if cfg.hide_tcp_xy:  # the planar TCP position then has to come from the images
-            state = torch.cat([torch.zeros_like(state[:, :2]), state[:, 2:]], dim=1)
+        state = self.expert_state(state)  # (B, 8)
         state_token = self.state_in(state)[:, None]  # (B, 1, d_e)
         if self.context_in is not None:
             state_token = state_token + self.context_in(prefix.context)[:, None]  # context (B, d)

@@ -23,7 +23,7 @@ class MLP(nn.Module):
     def __init__(self, width: int, hidden: int, out_dim: int | None = None) -> None:
         super().__init__()
         self.up = nn.Linear(width, hidden)
-        self.down = nn.Linear(hidden, out_dim or width)
+        self.down = nn.Linear(hidden, width if out_dim is None else out_dim)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.down(F.gelu(self.up(x), approximate="tanh"))

@@ -57,7 +57,9 @@ def test_layout_gain_is_the_slope_of_the_first_moves_on_the_demonstrated_ones():
         episodes.append(dataclasses.replace(episode, expert_actions=rng.uniform(-1, 1, (12, 7)).astype(np.float32)))
     firsts = first_windows(episodes, model_cfg)
     shown = firsts.chunks  # (E, H, A): each episode's first H expert actions
-    assert torch.equal(shown, torch.from_numpy(np.stack([e.expert_actions[:10] for e in episodes])))
+    assert torch.equal(
+        shown, torch.from_numpy(np.stack([e.expert_actions[: model_cfg.expert.horizon] for e in episodes]))
+    )
     assert layout_gain(_prior_answering(shown), firsts) == pytest.approx(1.0)
     assert layout_gain(_prior_answering(0.5 * shown + 0.2), firsts) == pytest.approx(0.5)
     same_move = shown.mean(0, keepdim=True).expand_as(shown)  # one first move whatever the episode

@@ -103,6 +103,23 @@ def test_resume_refuses_different_settings(model_cfg, tmp_path):
         pretrain(records, model_cfg, _cfg(steps=5, lr=5e-4), tmp_path)
 
 
+def test_resume_fills_settings_an_older_checkpoint_did_not_have(model_cfg, tmp_path):
+    import json
+
+    records = _records(model_cfg)
+    pretrain(records, model_cfg, _cfg(steps=2, checkpoint_every=2), tmp_path)
+    config_path = checkpoint_dirs(tmp_path)[-1] / "config.json"
+    config = json.loads(config_path.read_text())
+    del config["meta"]["pretrain"]["lambda_lookahead"]  # written before these settings existed
+    del config["meta"]["model"]["expert"]["keypoints"]
+    config_path.write_text(json.dumps(config))
+    assert pretrain(records, model_cfg, _cfg(steps=2, checkpoint_every=2), tmp_path).resumed_from == 2
+    config["meta"]["pretrain"]["lr"] = 0.5  # a setting that does differ is still refused
+    config_path.write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match="pretrain settings differ"):
+        pretrain(records, model_cfg, _cfg(steps=2, checkpoint_every=2), tmp_path)
+
+
 def test_pretraining_fits_the_state_statistics_of_its_demonstrations(model_cfg, tmp_path):
     records = _records(model_cfg)
     states = demo_dataset(records, model_cfg.prefix, horizon=10).states  # (W, 8)
@@ -126,6 +143,7 @@ def test_the_written_prior_builds_every_method(model_cfg, tmp_path, keypoints):
         policy = policy_from_prior(result.prior_dir, method)
         assert torch.equal(policy.prefix.patch_embed.weight, result.prior.prefix.patch_embed.weight)
         assert (policy.head.expert.keypoints is not None) == bool(keypoints)
+        assert policy.head.expert.lookahead_out is None  # pretraining's MLP is not part of a policy
         if keypoints:  # the keypoints the prior learnt are the ones the method starts from
             head = result.prior.flow_head if method == "rl-fm" else result.prior.consistency_head
             assert torch.equal(policy.head.expert.keypoints.out.weight, head.expert.keypoints.out.weight)
@@ -182,26 +200,36 @@ def test_demo_dataset_lookahead_is_the_tcp_planar_displacement_clamped_at_the_ep
     for j in range(dataset.num_windows):
         assert np.allclose(dataset.lookahead[j, 0].numpy(), xy[min(j + 2, 12)] - xy[j])
         assert np.allclose(dataset.lookahead[j, 1].numpy(), xy[12] - xy[j])  # 20 steps ahead is past the end
-    assert (dataset.lookahead_scale() >= 1e-3).all()
+    assert torch.allclose(dataset.lookahead_scale(), dataset.lookahead.std(dim=0).clamp_min(1e-3))
+    assert demo_dataset([record], model_cfg.prefix, horizon=4).lookahead is None  # not asked for
 
 
 def test_the_lookahead_objective_trains_the_keypoints_of_both_experts(model_cfg, tmp_path):
+    from graft_core.checkpoint import PriorModel
+
     expert = dataclasses.replace(model_cfg.expert, keypoints=2)
     with_keypoints = dataclasses.replace(model_cfg, expert=expert)
+    records = _records(model_cfg)
+    dataset = demo_dataset(records, model_cfg.prefix, horizon=4, lookahead_steps=expert.lookahead_steps)
+    torch.manual_seed(0)
+    prior = PriorModel(with_keypoints)
+    obs, _ = dataset.batch(torch.arange(6))
+    target = dataset.lookahead[:6] / dataset.lookahead_scale()  # (6, S_l, 2)
+    prefix = prior.prefix(obs)
+    heads = (prior.flow_head, prior.consistency_head)
+    sum((h.expert.lookahead(prefix, obs.state) - target).pow(2).mean() for h in heads).backward()
+    for head in heads:  # the objective alone reaches each expert's keypoint logits
+        assert all(layer.weight.grad.abs().sum() > 0 for layer in head.expert.keypoints.logits)
+        assert head.expert.action_out.weight.grad is None  # and nothing the actions are read from
+
     terms = []
-    result = pretrain(
-        _records(model_cfg),
+    pretrain(
+        records,
         with_keypoints,
         _cfg(steps=3, checkpoint_every=100, lambda_lookahead=1.0),
         tmp_path,
         progress=lambda step, info: terms.append(info["lookahead"]),
     )
-    assert len(terms) == 3 and all(np.isfinite(terms)) and terms[0] > 0
-    # Only this objective reads `lookahead_out`: it moved from its initial weights in both experts.
-    cfg = _cfg(steps=1, checkpoint_every=100, lambda_lookahead=1.0, lr=0.0)
-    initial = pretrain(_records(model_cfg), with_keypoints, cfg, tmp_path / "initial").prior
-    for name in ("flow_head", "consistency_head"):
-        trained, fresh = getattr(result.prior, name).expert, getattr(initial, name).expert
-        assert not torch.equal(trained.lookahead_out.down.weight, fresh.lookahead_out.down.weight)
+    assert len(terms) == 3 and all(np.isfinite(terms))
     with pytest.raises(ValueError, match="needs keypoints"):
         pretrain(_records(model_cfg), model_cfg, _cfg(steps=1, lambda_lookahead=1.0), tmp_path / "none")
