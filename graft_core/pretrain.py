@@ -21,7 +21,7 @@ its success there lands below the expert's, which leaves online adaptation room 
 docs/pretraining.md gives the command and seed of the shipped prior.
 
 Reading the layout: behaviour cloning alone learns the tasks' mean trajectories from the state and
-not where the objects are (the layout decides only the reach, a few per cent of the loss). With
+not where the objects are (the layout decides only the reach, the first steps of each episode). With
 `ExpertConfig.keypoints` and `lambda_lookahead`, both experts' soft-argmax keypoints also predict
 where the TCP will be in the plane 10/20/30 steps ahead, which the layout decides on every window
 (`graft bench fit`'s layout gain, docs/pretraining.md).
