@@ -60,6 +60,38 @@ class DemoDataset:
         return obs, self.chunks[windows]
 
 
+def frames_dataset(
+    frames: Sequence[tuple[str, dict]],
+    chunks: Sequence[np.ndarray],
+    cfg: PrefixConfig,
+    num_episodes: int,
+    lookahead: Tensor | None = None,
+) -> DemoDataset:
+    """Stack frames, each (episode id, observation), with their chunk labels (H, A) into a DemoDataset
+    (images must match cfg.image_size; a mismatch names the episode)."""
+    size = cfg.image_size
+    images: dict[str, list[np.ndarray]] = {v: [] for v in cfg.views}
+    for episode_id, obs in frames:
+        for view in cfg.views:
+            image = np.asarray(obs["images"][view])
+            if image.shape != (size, size, 3):
+                raise ValueError(
+                    f"episode {episode_id!r}: {view} images are {image.shape}, the model expects ({size}, {size}, 3)"
+                )
+            images[view].append(image)
+    instructions = [str(obs["instruction"]) for _, obs in frames]
+    tokens, mask = tokenize(instructions, cfg.vocab_size, cfg.max_text_tokens)
+    return DemoDataset(
+        images={v: torch.from_numpy(np.stack(x)) for v, x in images.items()},
+        states=torch.from_numpy(np.stack([np.asarray(obs["state"], dtype=np.float32) for _, obs in frames])),
+        text_tokens=tokens,
+        text_mask=mask,
+        chunks=torch.from_numpy(np.stack(chunks).astype(np.float32)),
+        num_episodes=num_episodes,
+        lookahead=lookahead,
+    )
+
+
 def demo_dataset(
     records: Sequence[EpisodeRecord],
     cfg: PrefixConfig,
@@ -72,9 +104,7 @@ def demo_dataset(
     `lookahead_steps`: also where the TCP is that many steps later (`DemoDataset.lookahead`)."""
     if not records:
         raise ValueError("pretraining needs at least one demonstration episode")
-    size = cfg.image_size
-    images: dict[str, list[np.ndarray]] = {v: [] for v in cfg.views}
-    states, instructions, chunks, lookahead = [], [], [], []
+    frames, chunks, lookahead = [], [], []
     for record in records:
         if expert_labels:
             if record.expert_actions is None:
@@ -84,29 +114,11 @@ def demo_dataset(
         tcp_xy = np.stack([np.asarray(o["state"], dtype=np.float32)[:2] for o in record.observations])  # (T + 1, 2)
         for window in windows:
             _, step = window.obs_key
-            obs = record.observations[step]
-            for view in cfg.views:
-                image = np.asarray(obs["images"][view])
-                if image.shape != (size, size, 3):
-                    raise ValueError(
-                        f"episode {record.episode_id!r}: {view} images are {image.shape}, the model expects "
-                        f"({size}, {size}, 3)"
-                    )
-                images[view].append(image)
-            states.append(np.asarray(obs["state"], dtype=np.float32))
-            instructions.append(str(obs["instruction"]))
+            frames.append((record.episode_id, record.observations[step]))
             chunks.append(window.actions)
             ahead = [tcp_xy[min(step + k, len(tcp_xy) - 1)] - tcp_xy[step] for k in lookahead_steps]
             lookahead.append(np.asarray(ahead, dtype=np.float32).reshape(len(lookahead_steps), 2))
     if not chunks:
         raise ValueError(f"no {horizon}-step windows in {len(records)} episodes (all shorter than the horizon?)")
-    tokens, mask = tokenize(instructions, cfg.vocab_size, cfg.max_text_tokens)
-    return DemoDataset(
-        images={v: torch.from_numpy(np.stack(x)) for v, x in images.items()},
-        states=torch.from_numpy(np.stack(states)),
-        text_tokens=tokens,
-        text_mask=mask,
-        chunks=torch.from_numpy(np.stack(chunks).astype(np.float32)),
-        num_episodes=len(records),
-        lookahead=torch.from_numpy(np.stack(lookahead)) if lookahead_steps else None,
-    )
+    ahead = torch.from_numpy(np.stack(lookahead)) if lookahead_steps else None
+    return frames_dataset(frames, chunks, cfg, len(records), ahead)

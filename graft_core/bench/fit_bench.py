@@ -31,8 +31,7 @@ import torch
 
 from graft_core.checkpoint import PriorModel, prior_config
 from graft_core.config import ModelConfig
-from graft_core.demos import DemoDataset, demo_dataset
-from graft_core.model.tokenizer import tokenize
+from graft_core.demos import DemoDataset, demo_dataset, frames_dataset
 from graft_core.pretrain import PretrainConfig, fresh_prior, train_step
 from graft_core.types import EpisodeRecord
 
@@ -128,20 +127,12 @@ def held_out_error(prior: PriorModel, held: DemoDataset, windows: torch.Tensor) 
 
 def first_windows(records: Sequence[EpisodeRecord], model_cfg: ModelConfig) -> DemoDataset:
     """The first window of each episode (E rows): its first observation and the expert's first H actions."""
-    horizon, prefix = model_cfg.expert.horizon, model_cfg.prefix
-    firsts = [r.observations[0] for r in records]
+    horizon = model_cfg.expert.horizon
     labels = [np.asarray(r.expert_actions[:horizon], dtype=np.float32) for r in records]
     if any(len(chunk) < horizon for chunk in labels):
         raise ValueError(f"every episode needs at least {horizon} expert actions for the layout gain")
-    tokens, mask = tokenize([str(o["instruction"]) for o in firsts], prefix.vocab_size, prefix.max_text_tokens)
-    return DemoDataset(
-        images={v: torch.from_numpy(np.stack([np.asarray(o["images"][v]) for o in firsts])) for v in prefix.views},
-        states=torch.from_numpy(np.stack([np.asarray(o["state"], dtype=np.float32) for o in firsts])),
-        text_tokens=tokens,
-        text_mask=mask,
-        chunks=torch.from_numpy(np.stack(labels)),  # (E, H, A)
-        num_episodes=len(records),
-    )
+    frames = [(r.episode_id, r.observations[0]) for r in records]
+    return frames_dataset(frames, labels, model_cfg.prefix, len(records))  # chunks (E, H, A)
 
 
 def layout_gain(prior: PriorModel, firsts: DemoDataset) -> float:
