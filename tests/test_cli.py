@@ -32,5 +32,5 @@ def test_bench_learner_defaults_match_the_paper_setup():
 
 def test_pretrain_refuses_the_lookahead_objective_without_keypoints(tmp_path):
     with pytest.raises(SystemExit, match="--lookahead-weight needs --keypoints"):
-        main(["pretrain", "--out", str(tmp_path / "run"), "--lookahead-weight", "1"])
+        main(["pretrain", "--out", str(tmp_path / "run"), "--keypoints", "0", "--lookahead-weight", "1"])
     assert not (tmp_path / "run").exists()  # refused before any demonstration is recorded

@@ -24,6 +24,13 @@ DEFAULT_DEMOS_PER_TASK = 100
 PRETRAIN_NOISE = 0.3  # relative noise on the expert's executed actions (the clone learns the clean ones)
 # Pretraining layouts start at seed 100_000 + 1000 * --seed, clear of the adaptation and evaluation seeds.
 DEMO_SEED_OFFSET = 100_000
+# The shipped prior's recipe, the command's defaults: soft-argmax keypoints per view and the lookahead
+# objective make the clone read the objects' layout from the images, without the random shift and at a
+# higher learning rate (docs/pretraining.md, "The layout gain"). The library's own defaults stay plain.
+SHIPPED_KEYPOINTS = 8
+SHIPPED_LOOKAHEAD_WEIGHT = 1.0
+SHIPPED_SHIFT_PIXELS = 0
+SHIPPED_LR = 1e-3
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -49,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    parser.add_argument("--lr", type=float, default=defaults.lr, help="peak learning rate")
+    parser.add_argument("--lr", type=float, default=SHIPPED_LR, help="peak learning rate")
     parser.add_argument(
         "--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps between checkpoints"
     )
@@ -82,17 +89,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--keypoints",
         type=int,
-        default=expert.keypoints,
+        default=SHIPPED_KEYPOINTS,
         help="soft-argmax keypoints per view added to the action experts' state token (0: none)",
     )
     parser.add_argument(
         "--lookahead-weight",
         type=float,
-        default=defaults.lambda_lookahead,
+        default=SHIPPED_LOOKAHEAD_WEIGHT,
         help="weight of the objective that has the keypoints predict the TCP's planar position ahead (0: off)",
     )
     parser.add_argument(
-        "--shift-pixels", type=int, default=defaults.shift_pixels, help="random-shift augmentation per view, pixels"
+        "--shift-pixels", type=int, default=SHIPPED_SHIFT_PIXELS, help="random-shift augmentation per view, pixels"
     )
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(

@@ -67,10 +67,12 @@ def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
         and "--randomize-range 0.02 " in config["meta"]["command"]
         and "--labels expert " in config["meta"]["command"]
     )
+    # the command's defaults are the shipped recipe: keypoints and the lookahead objective, trained
+    assert "--keypoints 8 " in config["meta"]["command"] and config["meta"]["pretrain"]["lambda_lookahead"] == 1.0
     assert config["meta"]["data"]["episodes_per_task"] == {TASK: 1}
     assert (tmp_path / "exported" / WEIGHTS_FILE).stat().st_size < 25e6
     policy = policy_from_prior(tmp_path / "exported", "graft")
-    assert policy.anchors is not None and policy.cfg.prefix.image_size == 128
+    assert policy.anchors is not None and policy.cfg.prefix.image_size == 128 and policy.cfg.expert.keypoints == 8
 
     # closed-loop selection over the run's two kept checkpoints, exported as a prior
     selected = tmp_path / "selected"
