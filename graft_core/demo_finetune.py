@@ -27,7 +27,7 @@ PREFIX_BATCH = 64  # windows per prefix pass while the outputs are precomputed
 
 @dataclass(frozen=True)
 class DemoFinetuneConfig:
-    lr: float = 3e-5  # the prior's final pretraining learning rate (3e-4 x its 10 % cosine floor)
+    lr: float = 3e-5  # the second prior's final pretraining learning rate (3e-4 x its 10 % cosine floor)
     batch_size: int = 64  # the learner's batch
     lambda_bc: float = 0.5  # eq. (actor_objective); with Adam only the gradient's direction matters
     grad_clip: float = 1.0

@@ -30,7 +30,13 @@ def test_bench_learner_defaults_match_the_paper_setup():
     assert callable(args.handler)
 
 
+def test_pretrain_defaults_are_the_shipped_priors_recipe():
+    args = build_parser().parse_args(["pretrain", "--out", "run"])
+    assert (args.keypoints, args.lookahead_weight, args.shift_pixels, args.lr) == (8, 1.0, 0, 1e-3)
+    assert (args.steps, args.batch_size, args.labels, args.randomize_range) == (4500, 32, "expert", 0.02)
+
+
 def test_pretrain_refuses_the_lookahead_objective_without_keypoints(tmp_path):
-    with pytest.raises(SystemExit, match="--lookahead-weight needs --keypoints"):
+    with pytest.raises(SystemExit, match="--lookahead-weight 1.0 needs --keypoints"):
         main(["pretrain", "--out", str(tmp_path / "run"), "--keypoints", "0", "--lookahead-weight", "1"])
     assert not (tmp_path / "run").exists()  # refused before any demonstration is recorded

@@ -189,7 +189,10 @@ def run(args: argparse.Namespace) -> int:
     if args.keypoints < 0 or args.lookahead_weight < 0:
         raise SystemExit("graft pretrain: --keypoints and --lookahead-weight must not be negative")
     if args.lookahead_weight > 0 and args.keypoints < 1:
-        raise SystemExit("graft pretrain: --lookahead-weight needs --keypoints N (the objective reads the keypoints)")
+        raise SystemExit(
+            f"graft pretrain: --lookahead-weight {args.lookahead_weight} needs --keypoints N (the objective reads "
+            "the keypoints); add --lookahead-weight 0 to train without keypoints"
+        )
     expert = ExpertConfig(
         width=args.expert_width,
         mlp_width=args.expert_mlp_width,

@@ -67,8 +67,10 @@ def test_pretrain_command_records_trains_resumes_and_exports(tmp_path, capsys):
         and "--randomize-range 0.02 " in config["meta"]["command"]
         and "--labels expert " in config["meta"]["command"]
     )
-    # the command's defaults are the shipped recipe: keypoints and the lookahead objective, trained
-    assert "--keypoints 8 " in config["meta"]["command"] and config["meta"]["pretrain"]["lambda_lookahead"] == 1.0
+    # the command's defaults are the shipped prior's recipe: keypoints, the lookahead objective, no shift, lr 1e-3
+    settings = config["meta"]["pretrain"]
+    assert "--keypoints 8 " in config["meta"]["command"] and settings["lambda_lookahead"] == 1.0
+    assert settings["shift_pixels"] == 0 and settings["lr"] == 1e-3
     assert config["meta"]["data"]["episodes_per_task"] == {TASK: 1}
     assert (tmp_path / "exported" / WEIGHTS_FILE).stat().st_size < 25e6
     policy = policy_from_prior(tmp_path / "exported", "graft")
