@@ -173,8 +173,48 @@ def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _failure_summary(modes: dict[str, int], top: int = 3) -> str:
+    ranked = sorted(modes.items(), key=lambda kv: -kv[1])[:top]
+    return ", ".join(f"{mode} {count}" for mode, count in ranked)
+
+
+def _before_after(rows: list[dict]) -> str:
+    """Autonomous successes / episodes on the prior's weights (policy version 0) and on the learner's."""
+    parts = []
+    for on_prior in (True, False):
+        got = [r for r in rows if (r["policy_version"] == 0) == on_prior]
+        parts.append(f"{sum(r['autonomous_success'] for r in got)} / {len(got)}")
+    return " | ".join(parts)
+
+
+def adaptation_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
+    """Per cell: does adaptation keep what the prior could do? Autonomous successes in training before the
+    actor first loads the learner's weights and after, beside the frozen evaluation and its failure modes."""
+    lines = [
+        "Per cell: autonomous successes / episodes in training on the prior's weights (before the first "
+        "publication) and on the learner's (after it), and the frozen evaluation's success with its most "
+        "common failure modes.",
+        "",
+        "| Task | Method | Seed | Learner updates | Before | After | Frozen evaluation |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        path = cell_dir(cfg, c["task"], c["method"], c["seed"]) / "metrics.jsonl"
+        before_after = _before_after(read_metrics(path)) if path.exists() else "n/a | n/a"
+        n_eval = c.get("eval_episodes", cfg.eval_episodes)
+        evaluation = f"{round(c['eval_success_rate'] * n_eval)}/{n_eval}"
+        if c.get("eval_failure_modes"):
+            evaluation += f" ({_failure_summary(c['eval_failure_modes'])})"
+        lines.append(
+            f"| {SHORT.get(c['task'], c['task'])} | {c['method']} | {c['seed']} | {c['learner_updates']} "
+            f"| {before_after} | {evaluation} |"
+        )
+    return "\n".join(lines)
+
+
 def write_report(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
-    """table.md (success, grounding, compute), cells.json and curves.png in the results folder; returns the text."""
+    """table.md (success, grounding, compute, per cell), cells.json and curves.png in the results folder;
+    returns the text."""
     total = len(cfg.methods) * len(cfg.tasks) * len(cfg.seeds)
     text = "\n\n".join(
         [
@@ -183,6 +223,7 @@ def write_report(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
             markdown_table(cfg, cells),
             grounding_table(cfg, cells),
             compute_table(cfg, cells),
+            adaptation_table(cfg, cells),
         ]
     )
     cfg.out_dir.mkdir(parents=True, exist_ok=True)

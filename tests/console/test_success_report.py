@@ -19,7 +19,14 @@ from console.success_bench import (
     prior_identity,
     run_cell,
 )
-from console.success_report import compute_table, grounding_table, markdown_table, mean_ci, write_report
+from console.success_report import (
+    adaptation_table,
+    compute_table,
+    grounding_table,
+    markdown_table,
+    mean_ci,
+    write_report,
+)
 
 
 def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates=300, hz=75.0):
@@ -65,6 +72,28 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
     assert "side 50.0 (10.0)" in grounding and "5.00" in grounding  # 50 % inside vs 10 % chance
     compute = compute_table(cfg, cells)
     assert "300 / 75" in next(line for line in compute.splitlines() if line.startswith("| rl-cp"))
+
+
+def test_per_cell_table_splits_training_at_the_first_publication(tmp_path):
+    cfg = _cfg(tmp_path, seeds=(0,))
+    folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
+    folder.mkdir(parents=True)
+    episodes = [(0, True), (0, False), (0, True), (1, False), (2, True), (3, False), (3, False)]
+    rows = [
+        {"kind": "episode", "episode": i, "policy_version": v, "autonomous_success": ok}
+        for i, (v, ok) in enumerate(episodes)
+    ]
+    rows.insert(2, {"kind": "learner", "iteration": 20})  # learner reports are not episodes
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    cell = {
+        **_cell("rl-cp", "liquid_transfer", 0, 1, 0.2, updates=120),
+        "eval_episodes": 50,
+        "eval_failure_modes": {"timeout": 5, "collision": 30, "misalignment": 4, "premature release": 1},
+    }
+    no_log = {**_cell("graft", "liquid_transfer", 0, 0, 0.0), "eval_episodes": 50, "eval_failure_modes": {}}
+    table = adaptation_table(cfg, [cell, no_log]).splitlines()
+    assert table[-2] == "| PL | rl-cp | 0 | 120 | 2 / 3 | 1 / 4 | 10/50 (collision 30, timeout 5, misalignment 4) |"
+    assert table[-1] == "| PL | graft | 0 | 300 | n/a | n/a | 0/50 |"
 
 
 def test_overall_pairs_tasks_by_seed_and_skips_seeds_missing_a_task(tmp_path):
