@@ -63,14 +63,16 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(cfg: SuccessBenchConfig, out_path: Path) -> Path:
-    """Rolling success, intervention rate and episode length against robot time, one column per task."""
+def plot_curves(cfg: SuccessBenchConfig, cells: list[dict], out_path: Path) -> Path:
+    """Rolling success, intervention rate and episode length against robot time, one column per task, for
+    the finished cells only (a cell still running would draw a curve that stops short)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tasks = list(cfg.tasks)
+    finished = {(c["task"], c["method"], c["seed"]) for c in cells}
     fig, axes = plt.subplots(3, len(tasks), figsize=(4 * len(tasks), 8), squeeze=False, sharex="col")
     keys = [
         ("rolling_success", "rolling success"),
@@ -81,7 +83,7 @@ def plot_curves(cfg: SuccessBenchConfig, out_path: Path) -> Path:
         for method in cfg.methods:
             for seed in cfg.seeds:
                 path = cell_dir(cfg, task, method, seed) / "metrics.jsonl"
-                if not path.exists():
+                if (task, method, seed) not in finished or not path.exists():
                     continue
                 rows = read_metrics(path)
                 minutes = [r["env_steps"] / 600.0 for r in rows]  # robot minutes at 10 Hz
@@ -229,5 +231,5 @@ def write_report(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     (cfg.out_dir / "table.md").write_text(text + "\n")
     (cfg.out_dir / "cells.json").write_text(json.dumps(cells, indent=2))
-    plot_curves(cfg, cfg.out_dir / "curves.png")
+    plot_curves(cfg, cells, cfg.out_dir / "curves.png")
     return text

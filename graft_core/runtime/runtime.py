@@ -57,7 +57,8 @@ class AdaptationRuntime:
         self.learner_thread = LearnerThread(learner, cfg.learner_threads)
         self.episode_index, self.env_steps = first_episode, env_steps
         self._start_time = time.monotonic() - wall_offset_s
-        self._learning_started_at: int | None = None
+        # (env steps, learner iteration) when pacing began; a resumed learner starts at its checkpoint's iteration.
+        self._pacing_origin: tuple[int, int] | None = None
         self._stop = threading.Event()
         self._reset_request = threading.Event()
 
@@ -173,8 +174,9 @@ class AdaptationRuntime:
         ratio = self.cfg.updates_per_env_step
         if ratio is None or not self.learner.ready():
             return
-        if self._learning_started_at is None:
-            self._learning_started_at = self.env_steps
-        owed = ratio * (self.env_steps - self._learning_started_at)
+        if self._pacing_origin is None:
+            self._pacing_origin = (self.env_steps, self.learner.iteration)
+        start_steps, start_iteration = self._pacing_origin
+        owed = start_iteration + ratio * (self.env_steps - start_steps)
         while self.learner.iteration < owed and not self._stop.is_set() and self.learner_thread.is_alive():
             time.sleep(0.001)

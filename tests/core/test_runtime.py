@@ -69,6 +69,16 @@ def test_short_run_learns_publishes_and_logs(tmp_path):
     assert (tmp_path / "metrics.jsonl").read_text().count("\n") == len(rows)
 
 
+def test_pacing_counts_from_a_resumed_learners_iteration(tmp_path):
+    runtime = _runtime(tmp_path, ratio=1.0)
+    runtime.learner.iteration = 40  # as if resumed from a checkpoint made at iteration 40
+    runtime.run(max_env_steps=50)
+    start_steps, start_iteration = runtime._pacing_origin
+    assert start_iteration == 40
+    # The actor waited before each step until the learner had made one update per env step since pacing began.
+    assert runtime.learner.iteration >= 40 + (runtime.env_steps - 1 - start_steps)
+
+
 def test_intervened_episodes_never_count_as_autonomous_success(tmp_path):
     runtime = _runtime(tmp_path, ratio=None)
     rows = runtime.run(max_env_steps=30)
