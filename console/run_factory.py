@@ -16,7 +16,7 @@ from pathlib import Path
 import sim
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
 from graft_core.config import RunConfig, method_config
-from graft_core.episode_log import load_episodes
+from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.runtime.actor import ChunkActor
@@ -74,19 +74,36 @@ def run_config_for(spec: RunSpec) -> RunConfig:
 def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: int) -> list:
     """The run's demonstration EpisodeRecords, recording them with the scripted expert if needed."""
     demos_dir = Path(spec.demos_dir) if spec.demos_dir else run_dir / "demos"
-    records, errors = load_episodes(demos_dir) if demos_dir.exists() else ([], [])
-    if errors:
-        raise RuntimeError("unreadable demonstrations: " + "; ".join(str(e) for e in errors))
+    records = task_demonstrations(demos_dir, spec.task)
     if len(records) < spec.num_demos:
         if spec.demos_dir:
-            raise RuntimeError(f"{demos_dir} holds {len(records)} demonstrations, the run needs {spec.num_demos}")
+            raise RuntimeError(
+                f"{demos_dir} holds {len(records)} demonstrations of {spec.task}, the run needs {spec.num_demos}"
+            )
         from console.demo_recorder import record_demos
 
         record_demos(
             spec.task, spec.num_demos, demos_dir, seed=10_000 + spec.seed, image_size=image_size, patch_size=patch_size
         )
-        records, _ = load_episodes(demos_dir)
+        records = task_demonstrations(demos_dir, spec.task)
     return records[: spec.num_demos]
+
+
+def task_demonstrations(demos_dir: Path, task: str) -> list[EpisodeRecord]:
+    """The folder's demonstrations of `task`, in log order; a folder may hold other tasks' (or other
+    episodes), which are skipped. An unreadable log is refused, naming the file, rather than skipped."""
+    records, errors = [], []
+    for path in list_episode_logs(demos_dir) if demos_dir.is_dir() else []:
+        try:
+            loaded = read_episode(path)
+        except EpisodeLogError as e:
+            errors.append(e)
+            continue
+        if loaded.record.is_demonstration and loaded.meta.get("task") == task:
+            records.append(loaded.record)
+    if errors:
+        raise RuntimeError("unreadable demonstrations: " + "; ".join(str(e) for e in errors))
+    return records
 
 
 def replay_from_logs(spec: RunSpec, run_dir: Path, cfg: RunConfig, episodes: list[EpisodeRecord]) -> ReplayBuffers:

@@ -75,18 +75,24 @@ def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:
 
 
 def open_run(run_dir: Path, spec: RunSpec | None = None, budget: Budget | None = None) -> tuple[Run, Budget]:
-    """A new run (spec and budget given) or the resumption of `run_dir` (both read back from it)."""
+    """A new run (spec and budget given) or the resumption of `run_dir` (spec read back from it, and the
+    budget too unless a new one is given)."""
     run_dir = Path(run_dir)
     budget_path = run_dir / BUDGET_FILE
     if spec is None:
         if not (run_dir / "run.json").exists():
             raise FileNotFoundError(f"{run_dir} is not a run folder (no run.json)")
         spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
-        budget = Budget(**json.loads(budget_path.read_text()))
-    run = build_run(spec, run_dir)
+        if budget is None:
+            if not budget_path.exists():
+                raise FileNotFoundError(f"{budget_path} is missing: give the resumed run a budget")
+            budget = Budget(**json.loads(budget_path.read_text()))
     if budget is None:
         raise ValueError("a new run needs a budget")
-    budget_path.write_text(json.dumps(dataclasses.asdict(budget)))
+    run = build_run(spec, run_dir)
+    tmp = budget_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(dataclasses.asdict(budget)))
+    os.replace(tmp, budget_path)
     load_learner(run)
     return run, budget
 

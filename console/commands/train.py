@@ -74,6 +74,23 @@ def parse_overrides(items: list[str]) -> dict[str, dict]:
     return overrides
 
 
+# Flags that define a run, with their defaults: a resumed run takes these from its run.json, so giving one is refused.
+RUN_DEFINING = {
+    "task": None,
+    "method": "graft",
+    "seed": 0,
+    "demos": None,
+    "num_demos": 10,
+    "prior": None,
+    "updates_per_step": None,
+    "no_human": False,
+    "learner_threads": 1,
+    "realtime_hz": None,
+    "set": [],
+    "run_dir": None,
+}
+
+
 def run(args: argparse.Namespace) -> int:
     from console.run_factory import DEFAULT_TASK, RunSpec
     from console.training import Budget, open_run, train
@@ -81,9 +98,16 @@ def run(args: argparse.Namespace) -> int:
     if args.realtime_hz is not None and args.realtime_hz <= 0:
         raise SystemExit(f"graft train: --realtime-hz must be above 0, got {args.realtime_hz}")
     if args.resume is not None:
-        if args.set or args.realtime_hz is not None:
-            raise SystemExit("graft train: a resumed run keeps its own settings; drop --set and --realtime-hz")
-        run_, budget = open_run(args.resume)
+        given = [
+            f"--{name.replace('_', '-')}" for name, default in RUN_DEFINING.items() if getattr(args, name) != default
+        ]
+        if given:
+            raise SystemExit(f"graft train: a resumed run keeps its own settings; drop {', '.join(given)}")
+        # A budget given on resume replaces the run's (to extend a finished run, say); otherwise it keeps its own.
+        new_budget = None
+        if args.budget_steps is not None or args.budget_minutes is not None:
+            new_budget = Budget(args.budget_steps, args.budget_minutes)
+        run_, budget = open_run(args.resume, budget=new_budget)
     else:
         if args.budget_steps is None and args.budget_minutes is None:
             raise SystemExit("graft train: give --budget-steps and/or --budget-minutes (or --resume RUN)")

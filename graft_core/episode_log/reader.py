@@ -88,6 +88,8 @@ def open_log(path: str | Path) -> Iterator[tuple[McapReader, Summary, dict]]:
             meta = json.loads(found[-1].metadata["json"])
         except (KeyError, ValueError) as e:
             raise EpisodeLogError(path, f"unreadable episode metadata ({type(e).__name__}: {e})") from e
+        if not isinstance(meta, dict):
+            raise EpisodeLogError(path, f"episode metadata is a {type(meta).__name__}, not a JSON object")
         if meta.get("format") != fmt.FORMAT_NAME:
             raise EpisodeLogError(path, f"not a {fmt.FORMAT_NAME} file (format {meta.get('format')!r})")
         if meta.get("version") != fmt.FORMAT_VERSION:
@@ -232,7 +234,7 @@ class _Frames:
                 info=dict(meta["info"]),
                 expert_actions=_expert_actions(steps, self.length, action_dim),
             )
-        except (KeyError, ValueError) as e:
+        except (KeyError, ValueError, TypeError) as e:
             raise EpisodeLogError(self.path, f"malformed episode ({type(e).__name__}: {e})") from e
         return LoadedEpisode(path=self.path, record=record, meta=meta, steps=steps)
 

@@ -42,5 +42,31 @@ def test_resume_keeps_the_runs_own_settings_and_the_rate_must_be_positive(tmp_pa
 
     with pytest.raises(SystemExit, match="keeps its own settings"):
         main(["train", "--resume", str(tmp_path), "--set", "learner.lambda_q=0.1"])
+    with pytest.raises(SystemExit, match="drop --task, --seed, --prior$"):
+        main(["train", "--resume", str(tmp_path), "--task", "liquid_transfer", "--seed", "3", "--prior", "p"])
+    with pytest.raises(FileNotFoundError, match="not a run folder"):  # a budget alone is allowed through
+        main(["train", "--resume", str(tmp_path), "--budget-steps", "100"])
     with pytest.raises(SystemExit, match="above 0"):
         main(["train", "--budget-steps", "10", "--realtime-hz", "0"])
+
+
+def test_a_shared_demonstrations_folder_gives_each_run_its_own_tasks_demonstrations(tmp_path):
+    import numpy as np
+
+    from console.run_factory import task_demonstrations
+    from graft_core.episode_log import episode_log_path, write_episode
+    from graft_core.synthetic import synthetic_episode
+    from tests.tiny_config import tiny_run_config
+
+    prefix, rng = tiny_run_config("graft").model.prefix, np.random.default_rng(0)
+    logs = [("pd-0", "petri_dish_delid", True), ("ct-0", "centrifuge_tube_load", True)]
+    logs += [("pd-online", "petri_dish_delid", False), ("pd-1", "petri_dish_delid", True)]
+    for i, (name, task, demo) in enumerate(logs):
+        record = synthetic_episode(name, 4, prefix, rng, demonstration=demo)
+        write_episode(episode_log_path(tmp_path, i), record, {"task": task})
+    assert [r.episode_id for r in task_demonstrations(tmp_path, "petri_dish_delid")] == ["pd-0", "pd-1"]
+    assert [r.episode_id for r in task_demonstrations(tmp_path, "centrifuge_tube_load")] == ["ct-0"]
+    assert task_demonstrations(tmp_path / "missing", "petri_dish_delid") == []
+    (tmp_path / "episode_000009.mcap").write_bytes(b"not a log")
+    with pytest.raises(RuntimeError, match="episode_000009.mcap"):
+        task_demonstrations(tmp_path, "petri_dish_delid")

@@ -242,6 +242,23 @@ def test_bad_files_are_reported_and_the_others_load(tmp_path: Path) -> None:
     assert [s.episode_id for s in summaries] == ["ep-0", "ep-10"] and len(errors) == 2
 
 
+def test_malformed_metadata_is_an_episode_log_error_and_the_others_load(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    write_episode(episode_log_path(tmp_path, 0), make_record(seed=0, length=4, episode_id="ep-0"), META)
+    not_an_object = episode_log_path(tmp_path, 1)
+    with not_an_object.open("wb") as f:
+        writer = Writer(f)
+        writer.start()
+        writer.add_metadata("episode", {"json": "[1, 2]"})
+        writer.finish()
+    write_episode(episode_log_path(tmp_path, 2), make_record(seed=2, length=4, episode_id="ep-2"), META)
+    records, errors = load_episodes(tmp_path)
+    assert [r.episode_id for r in records] == ["ep-0", "ep-2"]
+    assert [e.path for e in errors] == [not_an_object]
+    assert "not a JSON object" in errors[0].reason
+
+
 def test_corrupt_chunk_is_an_episode_log_error(tmp_path: Path) -> None:
     path = write_episode(tmp_path / "a.mcap", make_record(length=4), META)
     data = bytearray(path.read_bytes())

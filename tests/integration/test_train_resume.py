@@ -89,6 +89,15 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
     assert json.loads((run_dir / "run.json").read_text())["task"] == TASK
     assert (run_dir / "checkpoints" / "learner.pt").exists()
 
+    # A finished run resumed with a larger budget goes on to it, numbering on from its last episode.
+    extended = _train(["--resume", str(run_dir), "--budget-steps", str(budget + 100)])
+    output, _ = extended.communicate(timeout=600)
+    assert extended.returncode == 0, output
+    more = read_metrics(run_dir / "metrics.jsonl")
+    assert [r["episode"] for r in more] == list(range(len(more))) and len(more) > len(rows)
+    assert more[-1]["env_steps"] >= budget + 100
+    assert json.loads((run_dir / "budget.json").read_text())["env_steps"] == budget + 100
+
 
 def test_critic_probe_runs_on_a_recorded_run(tiny_prior_and_demos, tmp_path):
     from console.cli import main
