@@ -190,7 +190,7 @@ class RunManager:
             run.env.max_steps = cfg.max_episode_steps
         period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None
         live = LiveEnv(run.env, period)
-        teleop = Teleop(run.channel)
+        teleop = Teleop(run.channel, gripper_now=lambda: live.gripper_command, on_expired=self._lease_expired)
         run.runtime.env = live
         # A person before the simulated human, exactly as the factory orders the plain channel.
         run.runtime.intervener = FirstOf(teleop, run.human) if run.human is not None else teleop
@@ -205,13 +205,24 @@ class RunManager:
                 raise RunError(f"no live run (state {self.state})")
             return self.run, self.live, self.teleop
 
-    def take_over(self, owner: str) -> dict:
+    def take_over(self, owner: str, lease_s: float | None = None) -> dict:
+        """The person drives from the next step; the gripper holds the command the robot last executed.
+
+        With `lease_s`, control returns to the policy once the driver sends nothing (no drive command,
+        no heartbeat) for that long (the web dashboard's tabs take over so)."""
         _, live, teleop = self._live_run()
-        frame = live.frame
-        gripper = 1.0 if frame is None else float(getattr(live.env, "gripper_command", 1.0))
-        self._guard(teleop.take_over, owner, gripper)
+        gripper = live.gripper_command
+        self._guard(teleop.take_over, owner, gripper, lease_s)
         self._notify("driver")
+        return {**self.driver(), "gripper": gripper}
+
+    def heartbeat(self, owner: str) -> dict:
+        _, _, teleop = self._live_run()
+        self._guard(teleop.heartbeat, owner)
         return self.driver()
+
+    def _lease_expired(self, owner: str) -> None:
+        self._notify("driver")
 
     def hand_back(self, owner: str) -> dict:
         _, _, teleop = self._live_run()
@@ -251,11 +262,12 @@ class RunManager:
         return record
 
     def reset_episode(self, owner: str) -> dict:
-        run, _, teleop = self._live_run()
+        run, live, teleop = self._live_run()
         if teleop.owner not in (None, owner):
             raise RunError(f"{teleop.owner} is driving the robot; only they can reset the episode")
         run.runtime.request_reset()
-        return {"episode": run.runtime.episode_index, "reset": True}
+        live.wake()  # a paused run resets now, and stays paused at the next episode's start
+        return {"episode": run.runtime.episode_index, "reset": True, "paused": live.paused}
 
     def driver(self) -> dict:
         teleop = self.teleop
@@ -278,7 +290,9 @@ class RunManager:
 
     def status(self) -> dict:
         with self._lock:
-            run, live, state, request = self.run, self.live, self.state, self.request
+            run, live, state, request, teleop = self.run, self.live, self.state, self.request, self.teleop
+        if teleop is not None:
+            teleop.expire_lease()  # also while paused, when no step asks
         status: dict[str, Any] = {
             "state": state,
             "run": self.name,
@@ -303,6 +317,7 @@ class RunManager:
             frame = live.frame
             status["episode_step"] = None if frame is None else frame.episode_step
             status["control"] = control_figures(live)
+            status["gripper"] = live.gripper_command  # the gripper command the robot last executed
         return status
 
     def history(self) -> list[dict]:

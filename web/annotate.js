@@ -35,7 +35,7 @@ async function loadEpisode() {
   ann.name = $("episode").value;
   ann.info = await GRAFT.api(base());
   const props = await GRAFT.api(base() + "/proposals");
-  ann.loaded = props.frames; ann.edits = {}; ann.images = {};
+  ann.loaded = props.frames; ann.revision = props.revision; ann.edits = {}; ann.images = {};
   $("frame").max = ann.info.frames - 1;
   $("regions").innerHTML = "";
   for (let k = 0; k < ann.info.max_proposals; k++) {
@@ -185,11 +185,12 @@ async function save() {
     if (valid.some((row) => row.some(Boolean))) frames[t] = {masks: masks, valid: valid};
   }
   try {
-    const out = await GRAFT.api(base() + "/proposals", {method: "PUT", body: {frames: frames}});
+    // The revision this edit started from: a save by someone else since then is refused (409), not overwritten.
+    const out = await GRAFT.api(base() + "/proposals", {method: "PUT", body: {frames: frames, revision: ann.revision}});
     GRAFT.show($("msg"), `saved ${out.saved_frames.length} frames` +
       (out.live ? `; ${out.replay_frames_updated} replay frames updated, the learner's grounding update uses them now` : " (run not live)"));
     const props = await GRAFT.api(base() + "/proposals");
-    ann.loaded = props.frames; ann.edits = {};
+    ann.loaded = props.frames; ann.revision = props.revision; ann.edits = {};
     await setFrame(ann.t);
   } catch (err) {
     GRAFT.show($("msg"), err.message, true);

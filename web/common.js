@@ -44,5 +44,5 @@ const GRAFT = (() => {
     el.textContent = message;
     el.className = isError ? "message error" : "message";
   }
-  return {api, socket, withToken, owner, show};
+  return {api, headers, socket, withToken, owner, show};
 })();

@@ -1,9 +1,14 @@
 // Run dashboard: start/stop runs, live status over /ws, camera frames over /ws/cameras, take over and drive by keys.
+// A tab takes over with a lease and renews it every HEARTBEAT_MS, and hands back when it is closed, so a
+// closed or crashed tab (or a lost network) returns the robot to the policy within LEASE_S.
 "use strict";
 const $ = (id) => document.getElementById(id);
 const runMsg = $("run-msg"), driveMsg = $("drive-msg");
 const KEYS = {w: [1, 0, 0], s: [-1, 0, 0], a: [0, 1, 0], d: [0, -1, 0], r: [0, 0, 1], f: [0, 0, -1]};
 const STEP = 0.6;  // normalised action per key press: 6 mm at the sim's 10 mm per step
+const LEASE_S = 10, HEARTBEAT_MS = 3000;
+// The gripper command the key presses send: the robot's current one (status feed) until this tab drives,
+// so taking over holds a grip the policy closed instead of opening it.
 let gripper = 1.0, status = {};
 
 async function call(path, body, msgEl) {
@@ -62,6 +67,7 @@ function renderStatus(s) {
   ];
   $("status").innerHTML = rows.map(([k, v]) => `<div>${k}</div><div id="st-${k.split(" ")[0]}">${v}</div>`).join("");
   const mine = s.driver === GRAFT.owner;
+  if (!mine && typeof s.gripper === "number") gripper = s.gripper;
   $("take").disabled = s.driver !== null && s.driver !== undefined;
   $("back").disabled = $("open").disabled = $("close").disabled = !mine;
 }
@@ -87,7 +93,22 @@ $("start").onclick = () => call("/api/runs", {
 $("pause").onclick = () => call("/api/run/pause", undefined, runMsg);
 $("resume").onclick = () => call("/api/run/resume", undefined, runMsg);
 $("stop").onclick = () => call("/api/run/stop", undefined, runMsg);
-$("take").onclick = () => call("/api/control/take-over", undefined, driveMsg);
+$("take").onclick = async () => {
+  const out = await call("/api/control/take-over", {lease_s: LEASE_S}, driveMsg);
+  if (out) {
+    status.driver = out.owner;
+    if (typeof out.gripper === "number") gripper = out.gripper;
+  }
+};
+setInterval(() => {
+  if (status.driver === GRAFT.owner) GRAFT.api("/api/control/heartbeat", {method: "POST"}).catch(() => {});
+}, HEARTBEAT_MS);
+// Closing or leaving the tab while driving hands back at once (keepalive outlives the page; a beacon
+// cannot carry the owner and token headers). The lease covers the cases where this never runs.
+window.addEventListener("pagehide", () => {
+  if (status.driver !== GRAFT.owner) return;
+  fetch("/api/control/hand-back", {method: "POST", headers: GRAFT.headers(), keepalive: true}).catch(() => {});
+});
 $("back").onclick = () => call("/api/control/hand-back", undefined, driveMsg);
 $("open").onclick = () => { gripper = 1.0; call("/api/control/gripper", {value: 1.0}, driveMsg); };
 $("close").onclick = () => { gripper = -1.0; call("/api/control/gripper", {value: -1.0}, driveMsg); };

@@ -2,6 +2,10 @@
 
 The runtime steps the environment in its own thread; viewers and API handlers never touch MuJoCo
 themselves but read the latest `LiveFrame`, so a browser cannot stall or tear the control loop.
+
+A pause holds the runtime in `hold()`, which it calls before it chooses each step's action: so an
+action is never picked before a pause and executed after it (a person who takes over while paused
+drives the very next step). A reset requested while paused (`wake()`) or a verdict ends the hold.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ class LiveFrame:
     geoms: list[GeomPose]
     cameras: dict[str, CameraPose]
     target_pos: np.ndarray  # (3,) where the TCP is being driven
+    episode: int = 0  # grows by one per episode reset (LiveEnv.episodes)
     wall_time: float = field(default_factory=time.time)
 
     @property
@@ -69,6 +74,8 @@ class LiveEnv:
         self._running = threading.Event()
         self._running.set()
         self._release = threading.Event()
+        self._wake = threading.Event()
+        self._last_gripper: float | None = None  # the gripper command of the last executed action
         self._verdict: Verdict | None = None
         self.last_verdict: tuple[int, Verdict] | None = None  # (episode seq, verdict) of the last applied one
         self.episodes = 0
@@ -97,9 +104,19 @@ class LiveEnv:
         self._release.set()
         self._running.set()
 
+    def wake(self) -> None:
+        """End a pause's hold once, without resuming (the runtime has something to do: a reset)."""
+        self._wake.set()
+
     def set_verdict(self, verdict: Verdict) -> None:
         with self._lock:
             self._verdict = verdict
+
+    @property
+    def gripper_command(self) -> float:
+        """The gripper command the robot last executed (after a reset: the task's, open by default)."""
+        last = self._last_gripper
+        return float(getattr(self.env, "gripper_command", 1.0)) if last is None else last
 
     # ----- reading -----------------------------------------------------------------------------------------
     @property
@@ -119,17 +136,22 @@ class LiveEnv:
             self._verdict = None
         self.episodes += 1
         self._last_step_start = None
+        self._last_gripper = None
         self._publish(obs)
         return obs, info
 
-    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+    def hold(self) -> None:
+        """Called by the runtime before it chooses an action: blocks while paused."""
         self._hold_while_paused()
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         self._pace()
         now = time.monotonic()
         if self._last_step_start is not None:
             self.step_periods.append(now - self._last_step_start)
         self._last_step_start = now
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self._last_gripper = float(np.asarray(action, dtype=np.float64).reshape(-1)[6])
         with self._lock:
             verdict, self._verdict = self._verdict, None
         if verdict is not None:
@@ -149,11 +171,13 @@ class LiveEnv:
     # ----- internals ---------------------------------------------------------------------------------------
     def _hold_while_paused(self) -> None:
         if self._running.is_set():
+            self._wake.clear()
             return
         while not self._running.wait(0.05):
             with self._lock:
-                if self._verdict is not None or self._release.is_set():
+                if self._verdict is not None or self._release.is_set() or self._wake.is_set():
                     break
+        self._wake.clear()
         self._next_tick = None  # after a pause the schedule restarts: no burst of catch-up steps
         self._last_step_start = None
 
@@ -175,7 +199,9 @@ class LiveEnv:
         target = np.asarray(getattr(env, "target_pos", obs["state"][:3]), dtype=np.float64).copy()
         with self._new_frame:
             self._seq += 1
-            self._frame = LiveFrame(self._seq, int(getattr(env, "steps", 0)), obs, geoms, frame_cameras, target)
+            self._frame = LiveFrame(
+                self._seq, int(getattr(env, "steps", 0)), obs, geoms, frame_cameras, target, episode=self.episodes
+            )
             self._new_frame.notify_all()
 
 

@@ -1,7 +1,8 @@
 """Intervention routes: take over, drive (actions, goal pose, gripper), hand back, mark, reset.
 
 The caller is named by the `X-Graft-Owner` header; only the owner who took over may drive or hand
-back, so two people cannot drive at once (409 for the second).
+back, so two people cannot drive at once (409 for the second). A take-over with `lease_s` hands
+back by itself once its driver sends nothing (drive command or heartbeat) for that long.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from fastapi import APIRouter, Depends, Request
 
 from console.server.auth import owner_of, require_token
 from console.server.routes_runs import manager
-from console.server.schemas import ActionBody, GoalBody, GripperBody, MarkBody
+from console.server.schemas import ActionBody, GoalBody, GripperBody, MarkBody, TakeOverBody
 
 router = APIRouter(prefix="/api/control", tags=["control"], dependencies=[Depends(require_token)])
 
@@ -21,9 +22,14 @@ def driver(request: Request) -> dict:
     return manager(request).driver()
 
 
-@router.post("/take-over", summary="the policy stops acting; the robot holds until commanded")
-def take_over(request: Request) -> dict:
-    return manager(request).take_over(owner_of(request))
+@router.post("/take-over", summary="the policy stops acting; the robot holds (gripper as it was) until commanded")
+def take_over(request: Request, body: TakeOverBody | None = None) -> dict:
+    return manager(request).take_over(owner_of(request), None if body is None else body.lease_s)
+
+
+@router.post("/heartbeat", summary="the driver is still there: renews a take-over's lease (409 if not driving)")
+def heartbeat(request: Request) -> dict:
+    return manager(request).heartbeat(owner_of(request))
 
 
 @router.post("/hand-back", summary="control returns to the policy")
@@ -52,6 +58,10 @@ def mark(body: MarkBody, request: Request) -> dict:
     return manager(request).mark(owner_of(request), body.success)
 
 
-@router.post("/reset", summary="end the running episode now (kept, as truncated) and start the next")
+@router.post(
+    "/reset",
+    summary="end the running episode now (kept, as truncated) and start the next; a paused run "
+    "stays paused at the new episode's start",
+)
 def reset(request: Request) -> dict:
     return manager(request).reset_episode(owner_of(request))

@@ -3,6 +3,10 @@
 Saving replaces the episode's whole set (frames left out lose their masks), writes it into the MCAP
 log (update_proposals) and, when the run is live, into replay (ReplayBuffers.set_proposals), which is
 what the learner's grounding update samples from the next iteration on.
+
+Saves of one episode run one at a time (the log rewrite and the replay update together). GET
+answers the masks' `revision`; a PUT that sends it back is refused with 409 if someone saved the
+episode since (a PUT without one overwrites, as before).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from console.server.auth import require_token
 from console.server.routes_episodes import loaded
 from console.server.routes_runs import manager
 from console.server.schemas import ProposalsBody
-from graft_core.episode_log import update_proposals
+from graft_core.episode_log import StaleProposals, proposals_lock, proposals_revision, update_proposals
 from graft_core.replay.windows import frame_key
 from graft_core.types import ProposalMasks
 
@@ -31,11 +35,23 @@ def get_proposals(run: str, kind: str, name: str, request: Request) -> dict:
         "max_proposals": shape.proposals,
         "patches": shape.patches,
         "grid": shape.grid,
+        "revision": proposals_revision(ep.meta),
         "frames": {
             str(t): {"masks": m.masks.round(4).tolist(), "valid": m.valid.tolist()}
             for t, m in sorted(ep.record.proposals.items())
         },
     }
+
+
+def _array(rows: list, dtype, t: int, what: str, axes: str) -> np.ndarray:
+    if not rows:
+        return np.zeros((0,), dtype)
+    try:
+        return np.asarray(rows, dtype=dtype)
+    except ValueError as err:  # ragged nesting: rows of different lengths
+        raise HTTPException(
+            422, f"frame {t}: {what} is ragged (its rows differ in length); expected a full {axes} array"
+        ) from err
 
 
 def _check(frames: dict, shape: eps.MaskShape, length: int) -> dict[int, ProposalMasks]:
@@ -45,8 +61,8 @@ def _check(frames: dict, shape: eps.MaskShape, length: int) -> dict[int, Proposa
     for t, fm in frames.items():
         if not 0 <= t <= length:
             raise HTTPException(422, f"frame {t} is outside 0..{length}")
-        masks = np.asarray(fm.masks, dtype=np.float32) if fm.masks else np.zeros((0,), np.float32)
-        valid = np.asarray(fm.valid, dtype=bool) if fm.valid else np.zeros((0,), bool)
+        masks = _array(fm.masks, np.float32, t, "masks", "(V, K, P)")
+        valid = _array(fm.valid, bool, t, "valid", "(V, K)")
         if masks.shape != want:
             raise HTTPException(
                 422, f"frame {t}: masks have shape {list(masks.shape)}, expected (V, K, P) = {list(want)}"
@@ -63,26 +79,33 @@ def _check(frames: dict, shape: eps.MaskShape, length: int) -> dict[int, Proposa
 
 @router.put("/proposals", summary="save the episode's masks: into its log, and into the live run's replay")
 def put_proposals(run: str, kind: str, name: str, body: ProposalsBody, request: Request) -> dict:
-    path, ep = loaded(request, run, kind, name)
-    shape = eps.mask_shape(manager(request).run_dir(run), list(ep.meta["views"]))
-    proposals = _check(body.frames, shape, int(ep.meta["length"]))
-    update_proposals(path, proposals)
-    request.app.state.episode_cache.forget(path)
-    live = manager(request).live_buffers(run)
-    in_replay = 0
-    if live is not None:
-        episode_id = ep.record.episode_id
-        blank = ProposalMasks(
-            np.zeros((len(shape.views), shape.proposals, shape.patches), np.float32),
-            np.zeros((len(shape.views), shape.proposals), bool),
-        )
-        # Frames that lost their masks stop supervising too.
-        for t in sorted(set(ep.record.proposals) | set(proposals)):
-            key = frame_key(episode_id, t)
-            if key in live.frames:
-                live.set_proposals(key, proposals.get(t, blank))
-                in_replay += 1
+    path = eps.episode_path(manager(request).run_dir(run), kind, name)
+    with proposals_lock(path):
+        _, ep = loaded(request, run, kind, name)  # the log as the previous save left it
+        shape = eps.mask_shape(manager(request).run_dir(run), list(ep.meta["views"]))
+        proposals = _check(body.frames, shape, int(ep.meta["length"]))
+        try:
+            revision = update_proposals(path, proposals, expected_revision=body.revision)
+        except StaleProposals as err:
+            raise HTTPException(409, str(err)) from err
+        finally:
+            request.app.state.episode_cache.forget(path)
+        live = manager(request).live_buffers(run)
+        in_replay = 0
+        if live is not None:
+            episode_id = ep.record.episode_id
+            blank = ProposalMasks(
+                np.zeros((len(shape.views), shape.proposals, shape.patches), np.float32),
+                np.zeros((len(shape.views), shape.proposals), bool),
+            )
+            # Frames that lost their masks stop supervising too.
+            for t in sorted(set(ep.record.proposals) | set(proposals)):
+                key = frame_key(episode_id, t)
+                if key in live.frames:
+                    live.set_proposals(key, proposals.get(t, blank))
+                    in_replay += 1
     return {
+        "revision": revision,
         "saved_frames": sorted(proposals),
         "replay_frames_updated": in_replay,
         "live": live is not None,

@@ -20,6 +20,15 @@ class ActionBody(BaseModel):
     )
 
 
+class TakeOverBody(BaseModel):
+    lease_s: float | None = Field(
+        None,
+        gt=0,
+        le=600,
+        description="hand back to the policy once this tab sends nothing (drive command or heartbeat) for this long",
+    )
+
+
 class GoalBody(BaseModel):
     position: list[float] = Field(..., min_length=3, max_length=3, description="TCP goal in the world frame, m")
     wxyz: list[float] | None = Field(None, min_length=4, max_length=4, description="goal orientation quaternion")
@@ -41,4 +50,10 @@ class FrameMasks(BaseModel):
 class ProposalsBody(BaseModel):
     frames: dict[int, FrameMasks] = Field(
         ..., description="frame index -> masks; the saved set replaces the episode's (frames left out lose theirs)"
+    )
+    revision: int | None = Field(
+        None,
+        ge=0,
+        description="the masks' revision the edit started from (GET .../proposals); an older one than the log's is "
+        "refused with 409. Left out: no check",
     )

@@ -109,3 +109,5 @@ class ConsoleViewer:
         counts = {} if chunk is None else {v: a.shape[0] for v, a in chunk.attention.items()}
         self.cameras.update(overlay, counts)
         self.scene.update(frame, overlay.images if frames % FRUSTUM_IMAGE_EVERY == 0 else None)
+        for panel in list(self.panels.values()):
+            panel.follow(frame)

@@ -2,7 +2,9 @@
 mark the episode a success or a failure, reset it, pause the run.
 
 Each browser tab is its own owner (`viser-<client id>`), so the OverrideChannel's one-driver rule
-keeps two people from driving at once; the gizmo is per tab and only shown to the driver.
+keeps two people from driving at once; the gizmo is per tab and only shown to the driver. The gizmo
+sits on the tool at take-over and again at every new episode (`follow`): the server drops the goal
+at a reset, and a gizmo left at the previous episode's pose would make the next drag drive there.
 """
 
 from __future__ import annotations
@@ -38,7 +40,19 @@ class InterventionPanel:
         self.gizmo = client.scene.add_transform_controls(
             "/drive_gizmo", scale=0.12, line_width=3.0, depth_test=False, visible=False
         )
+        self._episode: int | None = None  # the episode whose start the gizmo was last seated at
         self._wire()
+
+    def seat(self, frame) -> None:
+        """Put the gizmo on the tool of `frame`."""
+        self.gizmo.position = frame.tcp_pos
+        self.gizmo.wxyz = frame.tcp_quat_wxyz
+
+    def follow(self, frame) -> None:
+        """Called with each new control-step frame: re-seat the gizmo on the tool when an episode begins."""
+        if frame.episode != self._episode:
+            self._episode = frame.episode
+            self.seat(frame)
 
     def _act(self, fn, *args) -> None:
         try:
@@ -58,8 +72,7 @@ class InterventionPanel:
         def _(_: viser.GuiEvent) -> None:
             frame = m.frame
             if frame is not None:
-                self.gizmo.position = frame.tcp_pos
-                self.gizmo.wxyz = frame.tcp_quat_wxyz
+                self.seat(frame)
             self._act(m.take_over, owner)
 
         self.back.on_click(lambda _: self._act(m.hand_back, owner))

@@ -30,11 +30,12 @@ and meta dicts round-trip exactly when they are made of JSON types.
 Writing: `EpisodeLogWriter(path, meta)` (streaming) or `write_episode(path, record, meta)`.
 Reading: `read_episode(path) -> LoadedEpisode(path, record, meta, steps)`,
 `read_episode_summary(path) -> EpisodeSummary`, `read_proposals(path)`,
-`load_episodes(directory) -> (records, errors)`. Editing: `update_proposals(path, proposals)`.
+`load_episodes(directory) -> (records, errors)`. Editing: `update_proposals(path, proposals)` (one save of a
+log at a time; `proposals_revision` counts them, a stale one raises `StaleProposals`).
 """
 
 from graft_core.episode_log.directory import list_episode_logs, list_unfinished, load_episodes, load_summaries
-from graft_core.episode_log.edit import update_proposals
+from graft_core.episode_log.edit import StaleProposals, proposals_lock, proposals_revision, update_proposals
 from graft_core.episode_log.errors import EpisodeLogError
 from graft_core.episode_log.format import EXPERT_ACTION_KEY, EpisodeLogConfig, camera_topic, episode_log_path
 from graft_core.episode_log.reader import (
@@ -63,5 +64,8 @@ __all__ = [
     "read_episode_summary",
     "read_proposals",
     "update_proposals",
+    "StaleProposals",
+    "proposals_lock",
+    "proposals_revision",
     "write_episode",
 ]

@@ -1,7 +1,17 @@
-"""Rewriting the proposal masks of a finished episode log, atomically (temp file + rename)."""
+"""Rewriting the proposal masks of a finished episode log, atomically (temp file + rename), one save at a time.
+
+Each rewrite bumps the log's `proposals_revision` (in its /episode record; 0 before any edit). A
+caller that passes the revision its edit started from gets `StaleProposals` instead of overwriting
+a newer save.
+"""
 
 from __future__ import annotations
 
+import os
+import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
@@ -16,25 +26,64 @@ from graft_core.episode_log.reader import open_log
 from graft_core.episode_log.writer import publish
 from graft_core.types import ProposalMasks
 
+REVISION_KEY = "proposals_revision"
 
-def update_proposals(path: str | Path, proposals: dict[int, ProposalMasks]) -> None:
-    """Make `proposals` the episode's proposal masks: frames left out lose theirs.
+_locks_guard = threading.Lock()
+_locks: dict[str, threading.RLock] = {}
+
+
+class StaleProposals(Exception):
+    """The log's masks were saved again since the edit being saved was loaded."""
+
+    def __init__(self, path: Path, expected: int, current: int) -> None:
+        self.path, self.expected, self.current = path, expected, current
+        super().__init__(
+            f"{path.name}: the masks were saved by someone else since they were loaded "
+            f"(revision {current}, the edit started from {expected}); reload and redo the edit"
+        )
+
+
+def proposals_revision(meta: dict) -> int:
+    """The revision of an episode's masks from its /episode record (0: never edited)."""
+    return int(meta.get(REVISION_KEY, 0))
+
+
+@contextmanager
+def proposals_lock(path: str | Path) -> Iterator[None]:
+    """Held while one episode's masks are saved: saves of the same log in this process run one at a time."""
+    key = os.path.realpath(path)
+    with _locks_guard:
+        lock = _locks.setdefault(key, threading.RLock())
+    with lock:
+        yield
+
+
+def update_proposals(
+    path: str | Path, proposals: dict[int, ProposalMasks], expected_revision: int | None = None
+) -> int:
+    """Make `proposals` the episode's proposal masks: frames left out lose theirs; returns the new revision.
 
     Every other record is copied unchanged; the /episode record (and its metadata copy) gets the
-    new `proposal_frames`. The new file is written beside the log as `<name>.mcap.tmp` and renamed
-    over it, so readers see either the old log or the new one, never a mix.
+    new `proposal_frames` and the next `proposals_revision`. The new file is written beside the log
+    as a uniquely named `<name>.mcap.<random>.tmp` and renamed over it, so readers see either the
+    old log or the new one, never a mix; saves of the same log are serialised (`proposals_lock`).
+    With `expected_revision`, a log whose revision differs raises `StaleProposals` and is left alone.
     """
     path = Path(path)
-    tmp = fmt.rewrite_path(path)
-    with open_log(path) as (reader, summary, meta):
+    with proposals_lock(path), open_log(path) as (reader, summary, meta):
         length, views, period = int(meta["length"]), list(meta["views"]), int(meta["step_period_ns"])
+        revision = proposals_revision(meta)
+        if expected_revision is not None and expected_revision != revision:
+            raise StaleProposals(path, expected_revision, revision)
         for t in proposals:
             if not 0 <= t <= length:
                 raise ValueError(f"proposals for frame {t}, but {path} has frames 0..{length}")
         encoded = {t: dumps(encode_proposals(t, proposals[t], views)) for t in sorted(proposals)}
-        meta = {**meta, "proposal_frames": sorted(proposals)}
+        meta = {**meta, "proposal_frames": sorted(proposals), REVISION_KEY: revision + 1}
+        fd, name = tempfile.mkstemp(prefix=path.name + ".", suffix=fmt.REWRITE_SUFFIX, dir=path.parent)
+        tmp = Path(name)
         try:
-            with open(tmp, "wb") as out:
+            with os.fdopen(fd, "wb") as out:
                 _copy_with(reader, summary, out, meta, encoded, period)
             publish(tmp, path)
         except (OSError, EpisodeLogError):
@@ -43,6 +92,7 @@ def update_proposals(path: str | Path, proposals: dict[int, ProposalMasks]) -> N
             raise EpisodeLogError(path, f"corrupt MCAP data while rewriting ({type(e).__name__}: {e})") from e
         finally:
             tmp.unlink(missing_ok=True)
+    return revision + 1
 
 
 def _copy_with(

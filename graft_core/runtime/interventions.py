@@ -34,12 +34,20 @@ def check_action(action: np.ndarray) -> np.ndarray:
     return action
 
 
+def _gripper_value(gripper: float) -> float:
+    gripper = float(gripper)
+    if not np.isfinite(gripper):
+        raise ValueError(f"the gripper command must be finite, got {gripper}")
+    return float(np.clip(gripper, -1.0, 1.0))
+
+
 class OverrideChannel:
     """An action source driven from outside (the console): take over, set actions, hand back.
 
     Only the owner that took over may drive or hand back, so two people cannot drive at once.
     While taken over and no new command has arrived, the robot holds still (zero motion, the
-    gripper held where it was last commanded).
+    gripper held where it was last commanded). `take_over` is told the gripper command the robot
+    last executed, so taking over holds the gripper as the policy left it (a closed grip stays closed).
     """
 
     def __init__(self) -> None:
@@ -62,11 +70,19 @@ class OverrideChannel:
         with self._lock:
             return self._action is not None
 
-    def take_over(self, owner: str) -> None:
+    def take_over(self, owner: str, gripper: float | None = None) -> None:
+        """`gripper`: the gripper command the robot last executed, held until the person commands another."""
         with self._lock:
             if self._owner not in (None, owner):
                 raise PermissionError(f"{self._owner} is driving the robot; wait until they hand back")
             self._owner, self._action = owner, None
+            if gripper is not None:
+                self._gripper = _gripper_value(gripper)
+
+    def hold_gripper(self, gripper: float) -> None:
+        """The gripper command to hold while no command is pending (the robot's current one, e.g. after a reset)."""
+        with self._lock:
+            self._gripper = _gripper_value(gripper)
 
     def hand_back(self, owner: str) -> None:
         with self._lock:

@@ -4,6 +4,11 @@ At each episode start the actor loads the newest published weights; each step an
 through the console, or the simulated human) may override the policy's action, and those steps carry
 h = 1; each finished episode is logged to MCAP, cut into windows and added to replay. An episode with
 any intervention never counts as an autonomous success.
+
+An environment may define `hold()`: the runtime calls it before it chooses each step's action (the
+console's pause blocks there, so no action is chosen before a pause and executed after it). A step
+info's `judged_by` (who gave a verdict that ended the episode) is kept in the step's log record and
+in the episode's info.
 """
 
 from __future__ import annotations
@@ -73,7 +78,9 @@ class AdaptationRuntime:
         self.learner_thread.stop()
 
     def request_reset(self) -> None:
-        """End the current episode now; it is kept as truncated."""
+        """End the current episode now (also while the environment holds a pause); it is kept as truncated.
+
+        An episode that has not taken a step yet is already a fresh one: the request is dropped."""
         self._reset_request.set()
 
     @property
@@ -119,11 +126,21 @@ class AdaptationRuntime:
         terminated = truncated = False
         period = None if self.cfg.realtime_hz is None else 1.0 / self.cfg.realtime_hz
         next_tick = time.monotonic()
+        judged_by = None
         while not (terminated or truncated):
             if self._stop.is_set() or self.learner_thread.error is not None:
                 recorder.discard()
                 return None
             self._pace()
+            self._hold()
+            if self._stop.is_set() or self.learner_thread.error is not None:
+                recorder.discard()
+                return None
+            if self._reset_request.is_set():
+                if recorder.length > 0:
+                    truncated = True
+                    break
+                self._reset_request.clear()
             action, intervened = self._choose(obs)
             obs, reward, terminated, truncated, info = self.env.step(action)
             self.env_steps += 1
@@ -132,6 +149,8 @@ class AdaptationRuntime:
                 "success": bool(info.get("success", False)),
                 "failure_mode": info.get("failure_mode"),
             }
+            if info.get("judged_by") is not None:
+                step_info["judged_by"] = judged_by = str(info["judged_by"])
             recorder.step(action, reward, intervened, obs, step_info)
             if self._reset_request.is_set():
                 truncated = True
@@ -142,7 +161,10 @@ class AdaptationRuntime:
                 time.sleep(max(0.0, next_tick - time.monotonic()))
         success = bool(info.get("success", False))
         failure = None if success else info.get("failure_mode") or ("reset" if self._reset_request.is_set() else None)
-        record = recorder.finish(terminated, truncated, success, failure, {"policy_version": self.actor.policy_version})
+        episode_info: dict = {"policy_version": self.actor.policy_version}
+        if judged_by is not None:
+            episode_info["judged_by"] = judged_by
+        record = recorder.finish(terminated, truncated, success, failure, episode_info)
         self.learner.buffers.add_online_episode(record)
         outcome = EpisodeOutcome(
             episode=self.episode_index,
@@ -160,6 +182,11 @@ class AdaptationRuntime:
         )
         self.episode_index += 1
         return self.metrics.add_episode(outcome, self.learner_thread.stats())
+
+    def _hold(self) -> None:
+        hold = getattr(self.env, "hold", None)
+        if callable(hold):
+            hold()
 
     def _choose(self, obs: dict) -> tuple[np.ndarray, bool]:
         override = None if self.intervener is None else self.intervener.action(obs)

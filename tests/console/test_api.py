@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -246,7 +248,59 @@ def test_mark_success_ends_the_episode_with_that_outcome(live):
     row = [r for r in manager.history() if r["episode"] == episode][0]
     assert row["success"] and row["autonomous_success"] and row["length"] < 25
     rows = client.get("/api/runs/live/episodes").json()["episodes"]
-    assert [r for r in rows if r["name"] == f"episode_{episode:06d}"][0]["success"]
+    row = [r for r in rows if r["name"] == f"episode_{episode:06d}"][0]
+    assert row["success"] and row["judged_by"] == "alice"  # the Episodes page says who judged it
+
+
+def test_a_reset_while_paused_takes_effect_and_the_run_stays_paused(live):
+    client, manager = live
+    episode = manager.status()["episode"]
+    wait_for(lambda: manager.status()["episode"] == episode and manager.frame.episode_step >= 2, 10, 0.01)
+    assert client.post("/api/run/pause").status_code == 200
+    try:
+        answer = client.post("/api/control/reset", headers=ALICE).json()
+        assert answer["reset"] and answer["paused"]
+        wait_for(lambda: manager.status()["episode"] > episode, 10)
+        assert manager.state == "paused"
+        row = [r for r in manager.history() if r["episode"] == episode][0]
+        assert row["failure_mode"] == "reset"
+        time.sleep(0.3)
+        assert manager.frame.episode_step == 0, "the next episode waits at its start until resumed"
+    finally:
+        assert client.post("/api/run/resume").status_code == 200
+
+
+def test_take_over_answers_the_held_gripper_and_a_lease_is_renewed_by_heartbeats(live):
+    client, manager = live
+    response = client.post("/api/control/take-over", json={"lease_s": 30}, headers=ALICE)
+    try:
+        assert response.status_code == 200
+        body = response.json()
+        assert body["owner"] == "alice" and -1.0 <= body["gripper"] <= 1.0
+        assert client.post("/api/control/heartbeat", headers=ALICE).status_code == 200
+        assert client.post("/api/control/heartbeat", headers=BOB).status_code == 409
+        bad = client.post("/api/control/take-over", json={"lease_s": 0}, headers=ALICE)
+        assert bad.status_code == 422
+    finally:
+        client.post("/api/control/hand-back", headers=ALICE)
+    assert manager.driver()["owner"] is None
+
+
+def test_a_stale_mask_save_is_a_409_and_changes_nothing(live, console_root):
+    client, _ = live
+    name, info = _demo(client)
+    v, k, p = len(info["views"]), info["max_proposals"], info["grid"] ** 2
+    url = f"/api/runs/live/demos/{name}/proposals"
+    loaded = client.get(url).json()
+    revision = loaded["revision"]
+    frame = {"masks": np.zeros((v, k, p)).tolist(), "valid": [[False] * k] * v}
+    first = client.put(url, json={"frames": {"2": frame}, "revision": revision})
+    assert first.status_code == 200 and first.json()["revision"] == revision + 1
+    path = console_root / "runs" / "live" / "demos" / f"{name}.mcap"
+    stamp = path.stat().st_mtime_ns
+    stale = client.put(url, json={"frames": {"3": frame}, "revision": revision})  # loaded before the first save
+    assert stale.status_code == 409 and "reload" in detail(stale)
+    assert path.stat().st_mtime_ns == stamp and client.get(url).json()["revision"] == revision + 1
 
 
 def test_mcap_download_reads_back(live, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +16,13 @@ from graft_core.episode_log import (
     EpisodeLogConfig,
     EpisodeLogError,
     EpisodeLogWriter,
+    StaleProposals,
     episode_log_path,
     list_episode_logs,
     list_unfinished,
     load_episodes,
     load_summaries,
+    proposals_revision,
     read_episode,
     read_episode_summary,
     read_proposals,
@@ -330,3 +333,40 @@ def test_update_proposals_replaces_masks(tmp_path: Path) -> None:
         update_proposals(path, {13: make_proposals(rng)})
     with pytest.raises(ValueError, match="views"):
         update_proposals(path, {0: ProposalMasks(np.zeros((3, K, P), np.float32), np.zeros((3, K), bool))})
+
+
+def test_concurrent_proposal_saves_are_serialised_and_counted(tmp_path: Path) -> None:
+    path = write_episode(tmp_path / "episode_000000.mcap", make_record(), META)
+    assert proposals_revision(read_episode_summary(path).meta) == 0
+    saves, errors = 6, []
+    barrier = threading.Barrier(saves)
+
+    def save(i: int) -> None:
+        try:
+            barrier.wait()
+            update_proposals(path, {i: make_proposals(np.random.default_rng(i))})
+        except Exception as err:
+            errors.append(err)
+
+    threads = [threading.Thread(target=save, args=(i,)) for i in range(saves)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors, errors
+    # Every save happened, one after the other: the log is whole and counts them all.
+    summary = read_episode_summary(path)
+    assert proposals_revision(summary.meta) == saves
+    assert len(read_proposals(path)) == 1 and summary.proposal_frames == sorted(read_proposals(path))
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temp file left
+
+
+def test_a_stale_proposal_save_is_refused_and_changes_nothing(tmp_path: Path) -> None:
+    path = write_episode(tmp_path / "episode_000000.mcap", make_record(), META)
+    rng = np.random.default_rng(3)
+    assert update_proposals(path, {1: make_proposals(rng)}, expected_revision=0) == 1
+    before = read_proposals(path)
+    with pytest.raises(StaleProposals, match="revision 1"):
+        update_proposals(path, {2: make_proposals(rng)}, expected_revision=0)  # loaded before the first save
+    assert_proposals_equal(read_proposals(path), before)
+    assert update_proposals(path, {2: make_proposals(rng)}, expected_revision=1) == 2

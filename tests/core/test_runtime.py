@@ -117,3 +117,85 @@ def test_simulated_human_ignores_a_short_flicker_and_steps_in_when_trouble_persi
     assert human.takeovers == 1
     with pytest.raises(ValueError, match="takeover_after"):
         SimulatedHuman(lambda: True, lambda obs: expert, takeover_after=0)
+
+
+def test_taking_over_holds_the_gripper_the_robot_last_executed():
+    channel = OverrideChannel()
+    channel.take_over("alice", gripper=-1.0)  # the policy had closed the gripper on a tube
+    held = channel.action({})
+    assert held[:6].tolist() == [0.0] * 6 and held[6] == -1.0
+    channel.hand_back("alice")
+    channel.take_over("bob", gripper=0.25)
+    assert channel.action({})[6] == pytest.approx(0.25)
+    channel.hold_gripper(1.0)  # a new episode: the reset opened it
+    assert channel.action({})[6] == 1.0
+    with pytest.raises(ValueError, match="finite"):
+        channel.take_over("bob", gripper=float("nan"))
+
+
+class _JudgedEnv(ToyReachEnv):
+    """A person's verdict ends each episode at step 4, as the console's LiveEnv reports it."""
+
+    def step(self, action):
+        obs, _, _, _, info = super().step(action)
+        info = {**info, "success": False, "failure_mode": None}
+        if self.steps == 4:
+            info = {**info, "failure_mode": "judged failure", "judged_by": "alice"}
+        return obs, 0.0, self.steps == 4, False, info
+
+
+def test_a_verdicts_author_reaches_the_episode_log(tmp_path):
+    from graft_core.episode_log import load_summaries, read_episode
+
+    runtime = _runtime(tmp_path, with_human=False, ratio=None)
+    runtime.env = _JudgedEnv(image_size=runtime.env.image_size)
+    runtime.run(max_env_steps=4)
+    summaries, errors = load_summaries(tmp_path / "episodes")
+    assert not errors and summaries[0].meta["info"]["judged_by"] == "alice"
+    steps = read_episode(summaries[0].path).steps
+    assert steps[-1]["info"]["judged_by"] == "alice"
+    assert "judged_by" not in steps[0]["info"]
+
+
+class _HoldingEnv(ToyReachEnv):
+    """Records the order of `hold()` and steps; asks for a reset from inside the hold at step 3 (as when paused)."""
+
+    def __init__(self, runtime_ref, **kw):
+        super().__init__(**kw)
+        self.calls, self.runtime_ref = [], runtime_ref
+
+    def hold(self):
+        self.calls.append(("hold", self.steps))
+        if self.steps == 3 and len(self.runtime_ref) and not self.runtime_ref[0]._reset_request.is_set():
+            self.runtime_ref[0].request_reset()
+
+    def step(self, action):
+        self.calls.append(("step", self.steps))
+        return super().step(action)
+
+
+class _Watcher:
+    """An intervener that never acts but sees when the runtime chooses each action."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self):
+        pass
+
+    def action(self, obs):
+        self.env.calls.append(("choose", self.env.steps))
+        return None
+
+
+def test_the_runtime_holds_before_choosing_and_a_reset_during_the_hold_takes_effect(tmp_path):
+    runtime = _runtime(tmp_path, with_human=False, ratio=None)
+    ref = []
+    env = _HoldingEnv(ref, image_size=runtime.env.image_size)
+    runtime.env, runtime.intervener = env, _Watcher(env)
+    ref.append(runtime)
+    row = runtime.run_episode(seed=0)
+    # hold, then choose, then step: an action is never chosen before a pause and executed after it.
+    assert env.calls[:6] == [("hold", 0), ("choose", 0), ("step", 0), ("hold", 1), ("choose", 1), ("step", 1)]
+    # The reset asked for during the hold at step 3 ended the episode there, without another step.
+    assert env.calls[-1] == ("hold", 3) and row["length"] == 3 and row["failure_mode"] == "reset"
