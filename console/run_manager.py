@@ -5,6 +5,8 @@ learner thread, so web requests and the viser stream never wait on either. Every
 does to the robot goes through here: start, pause, resume, stop; take over, drive, hand back; mark
 the episode a success or a failure; reset it. A person's verdict is applied by the `LiveEnv` wrapper
 (it ends the episode at the next step and becomes its outcome) and appended to `verdicts.jsonl`.
+The learner checkpoint is written after every episode and at the end, so a console run exports and
+resumes like a `graft train` run.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import sim
 from console.run_factory import Run, RunSpec, build_run
 from console.server.live_env import LiveEnv, LiveFrame, Verdict
 from console.server.teleop import Teleop
+from console.training import load_learner, save_learner
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 from graft_core.config import METHODS
 from graft_core.runtime.interventions import FirstOf
@@ -159,7 +162,16 @@ class RunManager:
                 self.state = "running"
                 self.started_at = time.monotonic()
             self._notify("state")
-            run.runtime.run(max_seconds=request.budget_minutes * 60, on_episode=lambda row: self._notify("episode"))
+
+            def on_episode(row: dict) -> None:
+                save_learner(run)  # so `graft export` and a later start under this name find the weights
+                self._notify("episode")
+
+            try:
+                run.runtime.run(max_seconds=request.budget_minutes * 60, on_episode=on_episode)
+            finally:
+                if run.runtime.learner_thread.error is None:
+                    save_learner(run)  # the learner has stopped: written now, with the updates since the last episode
             with self._lock:
                 self.state = "finished"
         except Exception as err:  # the browser shows it; the console process keeps serving
@@ -186,6 +198,7 @@ class RunManager:
             overrides=cfg.overrides,
         )
         run = build_run(spec, run_dir)
+        load_learner(run)  # a name that was run before goes on from its learner checkpoint
         if cfg.max_episode_steps is not None:
             run.env.max_steps = cfg.max_episode_steps
         period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None

@@ -332,6 +332,31 @@ def test_token_guards_data_and_control(tmp_path):
             assert '"status"' in ws.receive_text()
 
 
+def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_from_it(tmp_path):
+    from console.run_manager import StartRequest
+    from console.training import trained_policy
+    from tests.console.helpers import wait_running
+
+    manager = tiny_manager(tmp_path, realtime_hz=200.0)
+    manager.start(StartRequest(budget_minutes=5, name="again"))
+    wait_running(manager)
+    wait_for(lambda: manager.run.runtime.learner.iteration >= 3, 120)
+    manager.stop()
+    assert manager.state == "finished", manager.error
+    run_dir = tmp_path / "runs" / "again"
+    _, spec, iteration = trained_policy(run_dir)  # what `graft export` reads
+    assert spec.task == manager.request.task and iteration >= 3
+    episodes = manager.status()["episode"]
+
+    manager.start(StartRequest(budget_minutes=5, name="again"))
+    wait_running(manager)
+    try:
+        assert manager.run.runtime.learner.iteration >= iteration, "the learner started over from the prior"
+        assert manager.run.runtime.episode_index == episodes
+    finally:
+        manager.stop()
+
+
 def test_control_without_a_live_run(tmp_path):
     manager = tiny_manager(tmp_path)
     with TestClient(create_app(manager, ServerSettings(), with_viewer=False)) as client:
