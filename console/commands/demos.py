@@ -10,7 +10,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     text = "record successful scripted-expert demonstrations (one MCAP log each, with proposal masks)"
     parser = subparsers.add_parser("demos", help=text, description=text + ". Ten per task is the adaptation set.")
-    parser.add_argument("--task", required=True, help="sim task name (see `graft sim list`)")
+    parser.add_argument(
+        "--task",
+        required=True,
+        help="sim task: petri_dish_delid, centrifuge_tube_load, liquid_transfer or pipette_tip_attach",
+    )
     parser.add_argument("--n", type=int, default=10, help="successful demonstrations the folder should hold")
     parser.add_argument("--out", required=True, help="folder for the episode logs (created; existing demos count)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed; failed attempts move to the next")
