@@ -214,6 +214,7 @@ def test_takeover_steps_carry_h1_in_the_log(live, console_root):
     wait_for(lambda: manager.status()["episode"] > start_episode, 30)  # a fresh episode from its first step
     episode = manager.status()["episode"]
     wait_for(lambda: manager.status()["episode"] == episode and 3 <= manager.frame.episode_step <= 8, 10, 0.01)
+    driven_before = manager.teleop.driven_steps  # counts every person's step since the run began
     client.post("/api/control/take-over", headers=ALICE)
     sent = []
     for i in range(4):
@@ -223,7 +224,7 @@ def test_takeover_steps_carry_h1_in_the_log(live, console_root):
         # Send the next action only once a step has taken this one (a newer command replaces a pending one).
         wait_for(lambda: not manager.teleop.channel.pending, 5, 0.005)
     client.post("/api/control/hand-back", headers=ALICE)
-    driven = manager.teleop.driven_steps
+    driven = manager.teleop.driven_steps - driven_before
     wait_for(lambda: manager.status()["episode"] > episode, 30)
     log = console_root / "runs" / "live" / "episodes" / f"episode_{episode:06d}.mcap"
     record = read_episode(log).record
@@ -231,7 +232,8 @@ def test_takeover_steps_carry_h1_in_the_log(live, console_root):
     steps = np.flatnonzero(h)
     assert steps.size >= len(sent)
     assert np.all(np.diff(steps) == 1), "the driven steps are one contiguous block"
-    assert h.sum() <= driven
+    assert steps[-1] + 1 < record.length, "control went back to the policy inside the episode"
+    assert h.sum() == driven, "every step the person drove, and no other, carries h = 1"
     executed = record.actions[steps]
     for action in sent:
         assert np.any(np.all(np.isclose(executed, action, atol=1e-6), axis=1)), action
@@ -345,16 +347,18 @@ def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_fr
     assert manager.state == "finished", manager.error
     run_dir = tmp_path / "runs" / "again"
     _, spec, iteration = trained_policy(run_dir)  # what `graft export` reads
-    assert spec.task == manager.request.task and iteration >= 3
+    assert spec.task == manager.request.task and iteration == manager.run.runtime.learner.iteration >= 3
     episodes = manager.status()["episode"]
 
-    manager.start(StartRequest(budget_minutes=5, name="again"))
-    wait_running(manager)
+    # A new start under the name builds the run from its logs and its learner checkpoint (built here
+    # without starting it, so no update can run before the check).
+    run = manager._build(StartRequest(budget_minutes=5, name="again"))
     try:
-        assert manager.run.runtime.learner.iteration >= iteration, "the learner started over from the prior"
-        assert manager.run.runtime.episode_index == episodes
+        assert run.runtime.learner.iteration == iteration, "the learner started over from the prior"
+        assert run.runtime.episode_index == episodes
+        assert run.runtime.learner.publisher.latest().version == iteration  # the actor starts from those weights
     finally:
-        manager.stop()
+        manager.live.close()
 
 
 def test_control_without_a_live_run(tmp_path):

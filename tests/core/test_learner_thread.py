@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import threading
-import time
 
 from graft_core.learner import LearnerStats
 from graft_core.runtime.learner_thread import LearnerThread
 
 
-class SlowLearner:
-    """Stands in for Learner: each iteration holds its lock for `seconds`, as a long RL-FM update does."""
+class GatedLearner:
+    """Stands in for Learner: an iteration holds its lock until the test opens `gate` (a long RL-FM update)."""
 
-    def __init__(self, seconds: float) -> None:
-        self.seconds, self.iteration = seconds, 0
+    def __init__(self) -> None:
+        self.iteration = 0
+        self.gate, self.in_step = threading.Event(), threading.Event()
         self._lock = threading.Lock()
 
     def ready(self) -> bool:
@@ -21,9 +21,10 @@ class SlowLearner:
 
     def step(self) -> LearnerStats:
         with self._lock:
-            time.sleep(self.seconds)
+            self.in_step.set()
+            self.gate.wait()
             self.iteration += 1
-            return LearnerStats(self.iteration, self.seconds)
+            return LearnerStats(self.iteration, 0.0)
 
     def state_dict(self) -> dict:
         with self._lock:
@@ -31,26 +32,32 @@ class SlowLearner:
 
 
 def test_snapshot_returns_at_once_and_is_served_between_iterations():
-    learner = SlowLearner(0.3)
+    learner = GatedLearner()
     thread = LearnerThread(learner)
     thread.start()
     try:
-        time.sleep(0.05)  # an iteration is under way
+        assert learner.in_step.wait(5.0)  # an iteration is under way, and cannot finish until the gate opens
         got: list[tuple[dict, str]] = []
-        start = time.perf_counter()
-        thread.snapshot(lambda state: got.append((state, threading.current_thread().name)))
-        assert time.perf_counter() - start < 0.1  # the caller did not wait out the iteration
-        deadline = time.monotonic() + 5.0
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert got and got[0][1] == "graft-learner"
+        served = threading.Event()
+        caller = threading.Thread(
+            target=thread.snapshot,
+            args=(lambda state: (got.append((state, threading.current_thread().name)), served.set()),),
+        )
+        caller.start()
+        caller.join(5.0)
+        # snapshot() returned while the iteration still holds the learner: the caller did not wait on it.
+        assert not caller.is_alive() and not got
+        learner.gate.set()
+        assert served.wait(5.0)
+        assert got[0][1] == "graft-learner"
         assert got[0][0]["iteration"] >= 1  # taken after the running iteration finished
     finally:
+        learner.gate.set()
         thread.stop()
 
 
 def test_snapshot_without_a_running_thread_is_served_by_the_caller():
-    learner = SlowLearner(0.0)
+    learner = GatedLearner()
     thread = LearnerThread(learner)
     got: list[str] = []
     thread.snapshot(lambda state: got.append(threading.current_thread().name))
@@ -58,11 +65,12 @@ def test_snapshot_without_a_running_thread_is_served_by_the_caller():
 
 
 def test_requests_pending_at_stop_are_still_served():
-    learner = SlowLearner(0.2)
+    learner = GatedLearner()
     thread = LearnerThread(learner)
     thread.start()
-    time.sleep(0.05)
+    assert learner.in_step.wait(5.0)
     got: list[dict] = []
     thread.snapshot(got.append)
+    learner.gate.set()
     thread.stop()
     assert len(got) == 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from graft_core.episode_log import load_episodes
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 from graft_core.replay.buffer import ReplayBuffers
+from graft_core.replay.windows import episode_windows
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import OverrideChannel, SimulatedHuman, check_action
 from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
@@ -51,21 +54,37 @@ def _runtime(tmp_path, with_human=True, ratio=1.0):
 
 def test_short_run_learns_publishes_and_logs(tmp_path):
     runtime = _runtime(tmp_path)
+    demo_windows_before = runtime.learner.buffers.num_demo
+    initial = runtime.actor.policy.trainable_state_dict()
     rows = runtime.run(max_env_steps=60)
     assert runtime.learner.iteration > 0, "the learner never updated"
     assert max(r["policy_version"] for r in rows) > 0, "the actor never used published weights"
+    # The actor's weights are the published snapshot it last loaded, not its own starting copy.
+    used = runtime.actor.policy_version
+    assert used > 0 and used % runtime.learner.cfg.learner.publish_period == 0
+    actor_state = runtime.actor.policy.trainable_state_dict()
+    assert any(not torch.equal(actor_state[k], initial[k]) for k in actor_state), (
+        "the actor still runs its first weights"
+    )
     records, errors = load_episodes(tmp_path / "episodes")
     assert not errors and len(records) == len(rows)
     # The simulated human drove exactly the steps where the task said recovery was unlikely: t = 3, 4, 5.
     for record in records:
         assert record.interventions.tolist()[:7] == [False, False, False, True, True, True, False][: record.length]
+    # The logs read back with the mcap library itself: every /step message decodes to the record's step.
     with open(sorted((tmp_path / "episodes").glob("*.mcap"))[0], "rb") as f:
-        topics = {channel.topic for channel in make_reader(f).get_summary().channels.values()}
+        reader = make_reader(f)
+        topics = {channel.topic for channel in reader.get_summary().channels.values()}
+        steps = [json.loads(message.data) for _, channel, message in reader.iter_messages(topics=["/step"])]
     assert {"/camera/side", "/camera/wrist", "/step", "/tf"} <= topics
-    # Intervention windows entered the demo buffer beside the demonstrations' windows.
-    demo_windows = sum(r.length for r in records if r.interventions.any())
-    assert runtime.learner.buffers.num_demo > 2 * 12
-    assert demo_windows > 0
+    assert len(steps) == records[0].length
+    np.testing.assert_allclose([s["action"] for s in steps], records[0].actions, atol=1e-6)
+    assert [s["intervention"] for s in steps] == records[0].interventions.tolist()
+    # Exactly the windows with an h = 1 step entered the demo buffer beside the demonstrations' windows.
+    horizon = runtime.learner.buffers.config.horizon
+    intervention_windows = sum(w.has_intervention for r in records for w in episode_windows(r, horizon))
+    assert intervention_windows > 0
+    assert runtime.learner.buffers.num_demo == demo_windows_before + intervention_windows
     assert (tmp_path / "metrics.jsonl").read_text().count("\n") == len(rows)
 
 
@@ -82,6 +101,7 @@ def test_pacing_counts_from_a_resumed_learners_iteration(tmp_path):
 def test_intervened_episodes_never_count_as_autonomous_success(tmp_path):
     runtime = _runtime(tmp_path, ratio=None)
     rows = runtime.run(max_env_steps=30)
+    assert rows
     for row in rows:
         assert row["intervened"]
         assert not row["autonomous_success"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -10,6 +11,7 @@ import sys
 import time
 
 import pytest
+import torch
 
 from graft_core.checkpoint import PriorModel, prior_config, save_prior
 from graft_core.episode_log import list_episode_logs, load_episodes
@@ -71,7 +73,9 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    before = [p.name for p in list_episode_logs(run_dir / "episodes")]
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in list_episode_logs(run_dir / "episodes")}
+    checkpoint = run_dir / "checkpoints" / "learner.pt"
+    iteration_at_kill = torch.load(checkpoint, weights_only=False)["iteration"] if checkpoint.exists() else 0
 
     resumed = _train(["--resume", str(run_dir)])
     output, _ = resumed.communicate(timeout=600)
@@ -80,23 +84,30 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
     records, errors = load_episodes(run_dir / "episodes")
     assert not errors
     names = [p.name for p in list_episode_logs(run_dir / "episodes")]
-    assert names[: len(before)] == before, "episodes finished before the kill were lost or rewritten"
+    after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in list_episode_logs(run_dir / "episodes")}
+    assert {name: after.get(name) for name in before} == before, (
+        "episodes finished before the kill were lost or rewritten"
+    )
+    assert not list((run_dir / "episodes").glob("*.partial")), "the episode cut off by the kill was left behind"
     assert names == [f"episode_{i:06d}.mcap" for i in range(len(names))]
     assert len({r.episode_id for r in records}) == len(records)
     rows = read_metrics(run_dir / "metrics.jsonl")
     assert [r["episode"] for r in rows] == list(range(len(records)))
     assert rows[-1]["env_steps"] == sum(r.length for r in records) >= budget
     assert json.loads((run_dir / "run.json").read_text())["task"] == TASK
-    assert (run_dir / "checkpoints" / "learner.pt").exists()
+    # The resumed learner went on from the checkpoint it found, not from the prior.
+    assert torch.load(checkpoint, weights_only=False)["iteration"] >= iteration_at_kill
+    assert rows[-1]["learner"]["iteration"] >= iteration_at_kill
 
     # A finished run resumed with a larger budget goes on to it, numbering on from its last episode.
-    extended = _train(["--resume", str(run_dir), "--budget-steps", str(budget + 100)])
+    extended_budget = rows[-1]["env_steps"] + 100
+    extended = _train(["--resume", str(run_dir), "--budget-steps", str(extended_budget)])
     output, _ = extended.communicate(timeout=600)
     assert extended.returncode == 0, output
     more = read_metrics(run_dir / "metrics.jsonl")
     assert [r["episode"] for r in more] == list(range(len(more))) and len(more) > len(rows)
-    assert more[-1]["env_steps"] >= budget + 100
-    assert json.loads((run_dir / "budget.json").read_text())["env_steps"] == budget + 100
+    assert more[-1]["env_steps"] >= extended_budget
+    assert json.loads((run_dir / "budget.json").read_text())["env_steps"] == extended_budget
 
 
 def test_critic_probe_runs_on_a_recorded_run(tiny_prior_and_demos, tmp_path):
