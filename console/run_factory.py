@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import sim
-from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior, prior_identity
 from graft_core.config import RunConfig, method_config
 from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
@@ -118,6 +118,28 @@ def replay_from_logs(spec: RunSpec, run_dir: Path, cfg: RunConfig, episodes: lis
     return buffers
 
 
+PRIOR_FILE = "prior.json"  # the fingerprints of the prior a run started from
+
+
+def check_prior(run_dir: Path, prior_dir: str | Path) -> None:
+    """Record the run's prior on its first start; afterwards refuse a prior folder whose files changed, since
+    the run's learned weights only fit the prefix they were trained on. Runs made before prior.json existed
+    are not checked."""
+    path = Path(run_dir) / PRIOR_FILE
+    current = prior_identity(prior_dir)
+    if not path.exists():
+        if not (Path(run_dir) / "episodes").exists():
+            path.write_text(json.dumps(current, indent=2))
+        return
+    recorded = json.loads(path.read_text())
+    changed = [key for key, value in recorded.items() if current.get(key) != value]
+    if changed:
+        what = ", ".join(f"{k} {recorded[k]} -> {current.get(k)}" for k in changed)
+        raise ValueError(
+            f"{prior_dir} is not the prior {run_dir} started from ({what}); put that prior back or start a new run"
+        )
+
+
 def build_run(spec: RunSpec, run_dir: Path) -> Run:
     """Build (or, when run_dir already has episodes, resume) a run."""
     run_dir = Path(run_dir)
@@ -129,6 +151,7 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
             raise ValueError(f"{spec_path} describes a different run ({saved}); resume it with its own settings")
     else:
         spec_path.write_text(json.dumps(dataclasses.asdict(spec), indent=2))
+    check_prior(run_dir, spec.prior_dir)
     cfg = run_config_for(spec)
     policy = policy_from_prior(spec.prior_dir, spec.method)
     cfg = dataclasses.replace(cfg, model=policy.cfg)

@@ -15,7 +15,6 @@ and is never run again; an interrupted cell resumes from its run folder.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 from console.evaluation import evaluate
 from console.run_factory import RunSpec
 from console.training import Budget, open_run, train, trained_policy
-from graft_core.checkpoint import CONFIG_FILE, DEFAULT_PRIOR_DIR, WEIGHTS_FILE
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_identity
 from graft_core.config import method_config
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
@@ -65,26 +64,6 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
         time_compression=8.0,
         eval_episodes=5,
     )
-
-
-def _file_fingerprint(path: Path) -> str:
-    """The first 16 hex digits of a file's SHA-256."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
-
-
-def prior_fingerprint(prior_dir: Path) -> str:
-    """The prior weights' fingerprint: every cell of one table shares one prior."""
-    return _file_fingerprint(Path(prior_dir) / WEIGHTS_FILE)
-
-
-def prior_config_fingerprint(prior_dir: Path) -> str:
-    """The same for the prior's config.json, so a config-only change (flow steps, say) is not mixed in either."""
-    return _file_fingerprint(Path(prior_dir) / CONFIG_FILE)
-
-
-def prior_identity(prior_dir: Path) -> dict[str, str]:
-    """What a cell records of its prior: the weights' and the config's fingerprints."""
-    return {"prior": prior_fingerprint(prior_dir), "prior_config": prior_config_fingerprint(prior_dir)}
 
 
 SETTINGS_FILE = "settings.json"  # a cell's learning settings, written when it starts

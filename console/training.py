@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from console.run_factory import Run, RunSpec, build_run
+from console.run_factory import Run, RunSpec, build_run, check_prior
 from graft_core.checkpoint import policy_from_prior
 from graft_core.model.policy import GraftPolicy
 
@@ -68,6 +68,7 @@ def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:
     """The run's policy as its learner checkpoint left it: (policy, spec, learner iteration)."""
     run_dir = Path(run_dir)
     spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
+    check_prior(run_dir, spec.prior_dir)
     policy = policy_from_prior(spec.prior_dir, spec.method)
     state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False)
     policy.load_trainable_state_dict(state["policy"])

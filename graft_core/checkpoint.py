@@ -15,6 +15,7 @@ starts from the same prefix weights:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import typing
 from pathlib import Path
@@ -47,6 +48,20 @@ class CheckpointError(RuntimeError):
     def __init__(self, path: str | Path, reason: str) -> None:
         super().__init__(f"{path}: {reason}")
         self.path = Path(path)
+
+
+def _file_fingerprint(path: Path) -> str:
+    """The first 16 hex digits of a file's SHA-256."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def prior_identity(prior_dir: str | Path) -> dict[str, str]:
+    """A prior folder's fingerprints: of its weights ("prior") and of its config.json ("prior_config"), so a
+    run or a results table can tell when the prior it started from was replaced (a config-only change too)."""
+    return {
+        "prior": _file_fingerprint(Path(prior_dir) / WEIGHTS_FILE),
+        "prior_config": _file_fingerprint(Path(prior_dir) / CONFIG_FILE),
+    }
 
 
 # ----- configs ---------------------------------------------------------------------------------------------
