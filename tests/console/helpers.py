@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
 from pathlib import Path
 
 from console.run_manager import ManagerConfig, RunManager
+from console.server.live_env import LiveEnv
 from graft_core.checkpoint import PriorModel, save_prior
 from tests.tiny_config import tiny_run_config
 
@@ -51,3 +54,15 @@ def wait_for(predicate, timeout: float = 60.0, period: float = 0.05):
 def wait_running(manager: RunManager, timeout: float = 120.0) -> None:
     wait_for(lambda: manager.state in ("running", "failed") and manager.frame is not None, timeout)
     assert manager.state == "running", manager.error
+
+
+def blocked_in_hold(thread: threading.Thread | None) -> bool:
+    """Whether `thread` is waiting inside `LiveEnv.hold()` right now (not just passing through it)."""
+    frame = sys._current_frames().get(thread.ident) if thread is not None and thread.is_alive() else None
+    if frame is None or frame.f_code.co_name != "wait":  # innermost: an Event/Condition wait
+        return False
+    while frame is not None:
+        if frame.f_code is LiveEnv.hold.__code__:
+            return True
+        frame = frame.f_back
+    return False

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -13,7 +11,7 @@ from console.server.app import create_app
 from console.server.settings import ServerSettings
 from graft_core.episode_log import read_episode, read_proposals
 from graft_core.replay.windows import frame_key
-from tests.console.helpers import tiny_manager, wait_for
+from tests.console.helpers import blocked_in_hold, tiny_manager, wait_for
 
 ALICE, BOB = {"X-Graft-Owner": "alice"}, {"X-Graft-Owner": "bob"}
 
@@ -185,7 +183,19 @@ def test_oversized_upload_is_refused(live, console_root):
 def test_saved_masks_reach_the_log_and_the_learner(live, console_root):
     client, manager = live
     name, info = _demo(client)
+    buffers = manager.run.runtime.learner.buffers
+    had_masks = set(info["proposal_frames"])  # the recorded demo's own, if any
+    # First frame 2 gets masks of its own, so the save below has a frame whose masks it takes away.
     v, k, p = len(info["views"]), info["max_proposals"], info["grid"] ** 2
+    earlier = np.zeros((v, k, p), np.float32)
+    earlier[0, 0, :2] = 1.0
+    earlier_valid = np.zeros((v, k), bool)
+    earlier_valid[0, 0] = True
+    body = {"frames": {"2": {"masks": earlier.tolist(), "valid": earlier_valid.tolist()}}}
+    assert client.put(f"/api/runs/live/demos/{name}/proposals", json=body).status_code == 200
+    assert buffers.frames.proposal_masks(frame_key(info["episode_id"], 2)).any_valid
+    _, info = _demo(client)
+    assert 2 in info["proposal_frames"]
     masks = np.zeros((v, k, p), np.float32)
     masks[0, 0, :3] = 1.0
     masks[1, 1, 5] = 0.5
@@ -197,13 +207,14 @@ def test_saved_masks_reach_the_log_and_the_learner(live, console_root):
     assert response.json()["live"] and response.json()["replay_frames_updated"] >= 1
     saved = read_proposals(console_root / "runs" / "live" / "demos" / f"{name}.mcap")
     assert sorted(saved) == [1] and np.array_equal(saved[1].masks, masks)
-    buffers = manager.run.runtime.learner.buffers
     stored = buffers.frames.proposal_masks(frame_key(info["episode_id"], 1))
     assert np.array_equal(stored.masks, masks) and np.array_equal(stored.valid, valid)
-    # The frames that lost their masks stop supervising the anchors.
-    dropped = [t for t in info["proposal_frames"] if t != 1]
-    if dropped:
-        assert not buffers.frames.proposal_masks(frame_key(info["episode_id"], dropped[0])).any_valid
+    # The frames that lost their masks stop supervising the anchors: frame 2 (given masks above) and any
+    # frame the recorded demo had masks for.
+    dropped = sorted((had_masks | set(info["proposal_frames"])) - {1})
+    assert 2 in dropped
+    for t in dropped:
+        assert not buffers.frames.proposal_masks(frame_key(info["episode_id"], t)).any_valid, t
     got = client.get(f"/api/runs/live/demos/{name}/proposals").json()["frames"]
     assert list(got) == ["1"]
 
@@ -256,17 +267,23 @@ def test_mark_success_ends_the_episode_with_that_outcome(live):
 
 def test_a_reset_while_paused_takes_effect_and_the_run_stays_paused(live):
     client, manager = live
+    runtime, episodes_thread = manager.run.runtime, manager._thread  # the thread that steps the environment
     episode = manager.status()["episode"]
     wait_for(lambda: manager.status()["episode"] == episode and manager.frame.episode_step >= 2, 10, 0.01)
     assert client.post("/api/run/pause").status_code == 200
     try:
+        wait_for(lambda: blocked_in_hold(episodes_thread), 10, 0.005)  # the pause holds it before its next step
+        steps, resets = runtime.env_steps, manager.frame.episode
         answer = client.post("/api/control/reset", headers=ALICE).json()
         assert answer["reset"] and answer["paused"]
         wait_for(lambda: manager.status()["episode"] > episode, 10)
         assert manager.state == "paused"
         row = [r for r in manager.history() if r["episode"] == episode][0]
-        assert row["failure_mode"] == "reset"
-        time.sleep(0.3)
+        assert row["failure_mode"] == "reset" and row["env_steps"] == steps  # ended without another step
+        # The next episode has begun and is held again before its first step, until resumed.
+        wait_for(lambda: manager.frame.episode > resets and blocked_in_hold(episodes_thread), 10, 0.005)
+        assert manager.status()["episode"] == episode + 1
+        assert runtime.env_steps == steps, "no step is taken while paused"
         assert manager.frame.episode_step == 0, "the next episode waits at its start until resumed"
     finally:
         assert client.post("/api/run/resume").status_code == 200
@@ -370,11 +387,27 @@ def test_control_without_a_live_run(tmp_path):
         assert client.post("/api/run/stop").status_code == 409
 
 
-def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live):
+def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live, console_root, tmp_path):
+    from rerun.chunk import RrdReader
+
     client, _ = live
     name = client.get("/api/runs/live/episodes").json()["episodes"][0]["name"]
     response = client.get(f"/api/runs/live/episodes/{name}/rrd")
-    assert response.status_code == 200 and len(response.content) > 1000
+    assert response.status_code == 200
+    assert response.content[:4] == b"RRF2", "not a Rerun .rrd stream"
+    rrd = tmp_path / "episode.rrd"
+    rrd.write_bytes(response.content)
+    record = read_episode(console_root / "runs" / "live" / "episodes" / f"{name}.mcap").record
+    reader = RrdReader(rrd)
+    assert [(r.application_id, r.recording_id) for r in reader.recordings()] == [("graft_episode", record.episode_id)]
+    rows: dict[str, int] = {}
+    for chunk in reader.stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    frames, steps = len(record.observations), record.length
+    for view in record.observations[0]["images"]:  # every camera image of the episode, one per frame
+        assert rows.get(f"/camera/{view}") == frames, (view, rows)
+    assert rows.get("/world/ee") == frames
+    assert rows.get("/intervention") == rows.get("/reward") == rows.get("/action/gripper") == steps
     response = client.get(f"/api/runs/live/episodes/{name}/rerun", follow_redirects=False)
     assert response.status_code == 307 and response.headers["location"].startswith("/rerun/index.html?url=")
     assert client.get("/rerun/secrets.txt").status_code == 404

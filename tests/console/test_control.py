@@ -20,6 +20,7 @@ from console.server.schemas import FrameMasks
 from console.server.teleop import Teleop
 from console.viewer.intervention_panel import InterventionPanel
 from graft_core.runtime.interventions import OverrideChannel
+from tests.console.helpers import blocked_in_hold, wait_for
 
 STATE = np.array([0.4, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0, 0.04], np.float32)
 
@@ -150,16 +151,21 @@ def test_a_paused_step_holds_before_the_action_is_chosen_and_a_reset_wakes_it(tm
     threading.Thread(target=lambda: (live.step(np.zeros(7, np.float32)), done.set()), daemon=True).start()
     assert done.wait(2.0)
     released = threading.Event()
-    threading.Thread(target=lambda: (live.hold(), released.set()), daemon=True).start()
-    assert not released.wait(0.3), "hold() must block while paused"
+    holder = threading.Thread(target=lambda: (live.hold(), released.set()), daemon=True)
+    holder.start()
+    # hold() blocks while paused: its thread is seen waiting inside it, and has not come out of it.
+    wait_for(lambda: blocked_in_hold(holder), 5, 0.005)
+    assert not released.is_set() and holder.is_alive(), "hold() must block while paused"
     answer = manager.reset_episode("alice")
     assert answer["reset"] and answer["paused"]
     assert manager.run.runtime.reset_requested.is_set()
     assert released.wait(2.0), "a reset asked for while paused must take effect now"
     assert live.paused  # and the run stays paused
     again = threading.Event()
-    threading.Thread(target=lambda: (live.hold(), again.set()), daemon=True).start()
-    assert not again.wait(0.3)
+    second = threading.Thread(target=lambda: (live.hold(), again.set()), daemon=True)
+    second.start()
+    wait_for(lambda: blocked_in_hold(second), 5, 0.005)  # the wake was used up: the next hold blocks again
+    assert not again.is_set()
     live.resume()
     assert again.wait(2.0)
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from console.cli import main
 from console.success_bench import (
@@ -122,12 +124,33 @@ def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path,
     folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
     folder.mkdir(parents=True)
     (folder / "cell.json").write_text(json.dumps(cell))
+    rows = [
+        {
+            "kind": "episode",
+            "env_steps": 600 * i,
+            "rolling_success": i / 10,
+            "intervention_rate": 0.5,
+            "episode_length": 40,
+            "policy_version": i // 2,
+            "autonomous_success": i > 5,
+        }
+        for i in range(1, 11)
+    ]
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
     assert finished_cells(cfg) == [cell]
     text = write_report(cfg, finished_cells(cfg))
     assert text.startswith("1 of 2 cells finished")
     assert (tmp_path / "table.md").read_text().strip() == text
     assert json.loads((tmp_path / "cells.json").read_text()) == [cell]
-    assert (tmp_path / "curves.png").stat().st_size > 0
+    with Image.open(tmp_path / "curves.png") as png:
+        picture = np.asarray(png.convert("RGB")).astype(int)
+    height, width, _ = picture.shape
+    # Three rows of plots over one column per task: one task gives a tall picture of a sensible size.
+    assert len(cfg.tasks) == 1 and 1.5 < height / width < 2.5 and 300 <= width <= 2000, (width, height)
+    assert (picture.min(axis=2) < 200).mean() > 0.01, "a blank picture"  # axes, ticks and labels are drawn
+    # The finished cell's curves are drawn in its method's colour (rl-cp is the first method: C0, at alpha 0.8).
+    curve = 0.8 * np.array([0x1F, 0x77, 0xB4]) + 0.2 * 255
+    assert (np.abs(picture - curve).max(axis=2) < 25).sum() > 100, "no curve of the finished cell"
     args = ["bench", "success", "--out", str(tmp_path), "--methods", "rl-cp", "graft"]
     assert main([*args, "--tasks", "liquid_transfer", "--seeds", "0", "--report-only"]) == 0
     assert "1 of 2 cells finished" in capsys.readouterr().out

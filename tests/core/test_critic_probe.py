@@ -93,12 +93,22 @@ def test_reranking_actor_runs_the_chunk_the_critics_value_most():
     plain.act(obs), single.act(obs)
     np.testing.assert_allclose(single.last_chunk.actions, plain.last_chunk.actions, atol=1e-6)
     # With several, the executed chunk is the candidate of highest value (here: largest first x action).
-    learner.q_value = lambda prefix, state, actions: actions[:, 0, 0]
+    scored = []
+
+    def q_value(prefix, state, actions):
+        scored.append(actions.detach().clone())
+        return actions[:, 0, 0]
+
+    learner.q_value = q_value
     picky = RerankingActor(learner, 4, candidates=6, seed=7)
     first = picky.act(obs)
     assert len(picky.queue) == 3 and first[0] == pytest.approx(picky.last_chunk.actions[0, 0])
-    rival = ChunkActor(learner.policy, 4, seed=7)
-    rival.act(obs)
-    assert picky.last_chunk.actions[0, 0] >= rival.last_chunk.actions[0, 0] - 1e-6
+    # The critics valued all six candidates once, and the chunk run is the one of highest value among them.
+    assert len(scored) == 1 and scored[0].shape[0] == 6
+    candidates = scored[0].numpy()
+    assert len(np.unique(candidates[:, 0, 0])) == 6, "the candidates must differ for the choice to matter"
+    best = int(np.argmax(candidates[:, 0, 0]))
+    assert picky.last_chunk.actions[0, 0] == pytest.approx(candidates[:, 0, 0].max())
+    np.testing.assert_allclose(picky.last_chunk.actions, candidates[best], atol=1e-6)
     with pytest.raises(ValueError, match="candidates"):
         RerankingActor(learner, 4, candidates=0)

@@ -212,12 +212,29 @@ def test_two_open_writers_do_not_mix(tmp_path: Path) -> None:
         assert_records_equal(r, read_episode(tmp_path / f"{r.episode_id}.mcap").record)
 
 
-def test_lossy_format_is_an_option(tmp_path: Path) -> None:
-    record = make_record(length=2)
-    path = write_episode(tmp_path / "a.mcap", record, META, EpisodeLogConfig(image_format="jpeg"))
+@pytest.mark.parametrize("image_format", ["jpeg", "webp"])
+def test_lossy_format_is_an_option(tmp_path: Path, image_format: str) -> None:
+    # Camera-like frames (smooth shading and a little sensor noise), where a lossy codec earns its keep.
+    record = make_record(length=4)
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:32, 0:32]
+    for t, obs in enumerate(record.observations):
+        for view in obs["images"]:
+            shade = np.stack([128 + 90 * np.sin(xx / 5 + t), 128 + 90 * np.cos(yy / 6), 100 + 3 * (xx + yy)], -1)
+            obs["images"][view] = np.clip(shade + rng.normal(0, 4, shade.shape), 0, 255).astype(np.uint8)
+    lossless = write_episode(tmp_path / "png.mcap", record, META)
+    path = write_episode(tmp_path / "lossy.mcap", record, META, EpisodeLogConfig(image_format=image_format))
     loaded = read_episode(path)
-    assert loaded.meta["image_format"] == "jpeg"
-    assert loaded.record.observations[0]["images"]["side"].shape == (32, 32, 3)
+    assert loaded.meta["image_format"] == image_format
+    assert len(loaded.record.observations) == len(record.observations)
+    errors = []
+    for got, sent in zip(loaded.record.observations, record.observations, strict=True):
+        for view in VIEWS:
+            image = got["images"][view]
+            assert image.shape == (32, 32, 3) and image.dtype == np.uint8
+            errors.append(np.abs(image.astype(int) - sent["images"][view].astype(int)).mean())
+    assert 0 < max(errors) < 8, errors  # close to the frames written, but not bit-exact
+    assert path.stat().st_size < lossless.stat().st_size
 
 
 def test_bad_files_are_reported_and_the_others_load(tmp_path: Path) -> None:

@@ -89,11 +89,22 @@ def test_publishes_every_p_iterations_and_snapshot_loads():
     snapshot = learner.publisher.latest()
     assert snapshot is not None and snapshot.version == 2
     assert learner.publisher.latest(newer_than=2) is None
+    # The snapshot is every trainable weight of the learner as it was at iteration 2.
+    published = {k: v.clone() for k, v in snapshot.state.items()}
+    at_publish = learner.policy.trainable_state_dict()
+    assert set(published) == set(at_publish)
+    for name, value in at_publish.items():
+        assert torch.equal(published[name], value), name
     actor_policy = GraftPolicy(cfg.model)
     actor_policy.load_trainable_state_dict(snapshot.state)
     learner.step()  # later updates do not leak into the published copy
-    name = next(iter(snapshot.state))
-    assert torch.equal(actor_policy.state_dict()[name], snapshot.state[name])
+    after = learner.policy.trainable_state_dict()
+    changed = [name for name in after if not torch.equal(after[name], published[name])]
+    assert changed, "the third update changed no weight, so the check below would prove nothing"
+    actor_state = actor_policy.state_dict()
+    for name, value in published.items():
+        assert torch.equal(snapshot.state[name], value), name
+        assert torch.equal(actor_state[name], value), name
 
 
 def test_grounding_update_trains_anchors_only():

@@ -307,20 +307,28 @@ def test_empty_demo_buffer_is_a_clear_error():
 def test_actor_thread_adds_while_learner_samples():
     rb = _filled_buffers()
     errors: list[BaseException] = []
+    sampled = threading.Semaphore(0)  # released once per batch the learner side has drawn
 
     def actor() -> None:
         try:
             for i in range(20):
+                # Each episode goes in only after another batch was drawn, so adding and sampling interleave.
+                if not sampled.acquire(timeout=60):
+                    raise TimeoutError("the sampling loop stopped drawing batches")
                 rb.add_online_episode(make_episode(f"live{i}", 15, terminated=True, interventions=(i % 15,)))
         except BaseException as err:  # surfaced below: a thread's exception does not fail the test
             errors.append(err)
 
-    thread = threading.Thread(target=actor)
+    thread = threading.Thread(target=actor, daemon=True)
     thread.start()
     gen = np.random.default_rng(0)
+    batches = 0
     while thread.is_alive():
         batch = sample_balanced(rb, 16, gen)
         assert all(k in rb.frames for k in batch.obs_keys + batch.next_obs_keys)
+        batches += 1
+        sampled.release()
     thread.join()
     assert not errors
+    assert batches >= 20, batches
     assert rb.num_online == (30 - H + 1) + 25 + 20 * 15

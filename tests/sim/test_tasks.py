@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
 import sim
 from sim.base_task import FAILURE_MODES, WORKSPACE_HIGH
+from sim.rotations import quat_from_axis_angle
 
 TASK_NAMES = sorted(sim.TASKS)
 
@@ -164,11 +166,81 @@ def test_scene_geoms_describe_a_moving_arm(name: str) -> None:
     assert "hand" in env.body_poses()
 
 
+def _drive_tcp(env, obs: dict, point: np.ndarray, tol: float = 0.0005, max_steps: int = 80) -> tuple[dict, dict]:
+    """Move the TCP straight to `point` with translation actions (gripper open); the last obs and info."""
+    info: dict = {}
+    for _ in range(max_steps):
+        error = point - obs["state"][:3]
+        if np.linalg.norm(error) < tol:
+            break
+        action = np.zeros(7, np.float32)
+        action[:3], action[6] = np.clip(error / 0.01, -1, 1), 1.0
+        obs, _, _, _, info = env.step(action)
+    return obs, info
+
+
+def _set_free_body(env, body: str, lift: float = 0.0, tilt: float = 0.0) -> None:
+    """Raise and tilt (about world x) a free body in place, as a knock would leave it."""
+    adr = env.model.jnt_qposadr[env.model.body(body).jntadr[0]]
+    env.data.qpos[adr + 2] += lift
+    if tilt:
+        env.data.qpos[adr + 3 : adr + 7] = quat_from_axis_angle(np.array([tilt, 0.0, 0.0]))
+    mujoco.mj_forward(env.model, env.data)
+
+
+def _press_tip_on_reservoir_rim(env, obs: dict) -> dict:
+    """The pipette tip pushed down onto the reservoir's wall for several steps."""
+    from sim.tasks.liquid_transfer import RESERVOIR_HALF, RESERVOIR_HEIGHT
+
+    rim = env.reservoir_center() + np.array([RESERVOIR_HALF + 0.0025, 0.0, RESERVOIR_HEIGHT])
+    obs, info = _drive_tcp(env, obs, rim + [0.0, 0.0, 0.01])
+    assert env.recoverable(), "still fine above the rim"
+    for _ in range(8):
+        obs, _, _, _, info = env.step(np.array([0, 0, -1, 0, 0, 0, 1], np.float32))
+    assert env.wall_steps > 5
+    return info
+
+
+def _hover_nozzle_off_a_tip_axis(env, obs: dict) -> dict:
+    """The nozzle just above a tip's collar, 4 mm off its axis: it is about to strike the rim."""
+    top = env.tip_top(env.nearest_tip())
+    obs, _ = _drive_tcp(env, obs, top + [0.004, 0.0, 0.021])
+    assert env.recoverable(), "still fine high above the tip"
+    _, info = _drive_tcp(env, obs, top + [0.004, 0.0, 0.001])
+    radial, depth = env.insertion(env.nearest_tip())
+    assert 0.002 < radial < 0.006 and -0.002 < depth < 0.0005, (radial, depth)
+    return info
+
+
+def _tip_the_tube(env, obs: dict) -> None:
+    _set_free_body(env, "tube", tilt=0.5)  # leaning 0.5 rad in the source rack
+
+
+def _lift_the_dish_off_its_holder(env, obs: dict) -> None:
+    _set_free_body(env, "dish_base", lift=0.01)  # no longer seated
+
+
+TROUBLE = {
+    "liquid_transfer": _press_tip_on_reservoir_rim,
+    "pipette_tip_attach": _hover_nozzle_off_a_tip_axis,
+    "centrifuge_tube_load": _tip_the_tube,
+    "petri_dish_delid": _lift_the_dish_off_its_holder,
+}
+
+
 @pytest.mark.parametrize("name", TASK_NAMES)
 def test_recoverable_is_a_judgement(name: str) -> None:
     env = sim.make(name, render=False)
-    env.reset(seed=0)
-    assert env.recoverable() is True
+    obs, info = env.reset(seed=0)
+    assert env.recoverable() is True and info["recoverable"] is True
+    assert not env.in_trouble()
+    info = TROUBLE[name](env, obs)
+    # Not recoverable because of the task's own sign of trouble: nothing irreversible, and time is left.
+    assert env.terminal_failure is None and not env.late()
+    assert env.in_trouble()
+    assert env.recoverable() is False
+    if info is not None:  # driven there by actions: the step's info says so too
+        assert info["recoverable"] is False
 
 
 @pytest.mark.parametrize("name", TASK_NAMES)
