@@ -180,11 +180,30 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "grounding_chance": result.chance,
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
+        "machine": machine_summary(),
         **prior,
         "settings": settings,
     }
     done.write_text(json.dumps(cell, indent=2))
     return cell
+
+
+def machine_summary() -> dict:
+    """What a cell ran on: its learner updates depend on it (bf16 hardware runs the prefix's cache misses in
+    bf16, several times faster than the float32 an AVX2-only CPU must use)."""
+    import os
+    import platform
+
+    from graft_core.precision import bf16_autocast_is_fast
+
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        names = [
+            line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines() if line.startswith("model name")
+        ]
+        model = names[0] if names else model
+    return {"cpu": model, "cores": os.cpu_count(), "bf16": bf16_autocast_is_fast("cpu")}
 
 
 def _ensure_demos(cfg: SuccessBenchConfig, task: str) -> None:

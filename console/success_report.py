@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import statistics
@@ -151,6 +152,12 @@ def grounding_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _machine_name(machine: dict | None) -> str:
+    if not machine:
+        return "not recorded"
+    return f"{machine['cpu']}, {machine['cores']} cores, bf16 {'yes' if machine['bf16'] else 'no'}"
+
+
 def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     """What each cell actually got: learner updates and the control-loop rate reached, mean over seeds."""
     grouped = _by_method_task(cfg, cells)
@@ -161,6 +168,8 @@ def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
         "| Method | " + " | ".join(SHORT.get(t, t) for t in cfg.tasks) + " |",
         "|" + "---|" * (len(cfg.tasks) + 1),
     ]
+    machines = collections.Counter(_machine_name(c.get("machine")) for c in cells)
+    lines[0] += " Machines: " + "; ".join(f"{name} ({n} cells)" for name, n in machines.most_common()) + "."
     for method in cfg.methods:
         row = [method]
         for task in cfg.tasks:

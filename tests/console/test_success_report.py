@@ -74,6 +74,20 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
     assert "side 50.0 (10.0)" in grounding and "5.00" in grounding  # 50 % inside vs 10 % chance
     compute = compute_table(cfg, cells)
     assert "300 / 75" in next(line for line in compute.splitlines() if line.startswith("| rl-cp"))
+    assert "Machines: not recorded (3 cells)." in compute
+    cells[0]["machine"] = {"cpu": "AMD EPYC", "cores": 2, "bf16": False}
+    assert "not recorded (2 cells); AMD EPYC, 2 cores, bf16 no (1 cells)" in compute_table(cfg, cells)
+
+
+def test_a_cell_records_the_machine_it_ran_on():
+    import os
+
+    from console.success_bench import machine_summary
+    from graft_core.precision import bf16_autocast_is_fast
+
+    machine = machine_summary()
+    assert machine["cores"] == os.cpu_count() and machine["bf16"] == bf16_autocast_is_fast("cpu")
+    assert isinstance(machine["cpu"], str) and machine["cpu"]
 
 
 def test_per_cell_table_splits_training_at_the_first_publication(tmp_path):
