@@ -8,7 +8,7 @@ from fastapi.testclient import TestClient
 from console.run_manager import StartRequest
 from console.server.app import create_app
 from console.server.settings import ServerSettings
-from tests.console.helpers import tiny_manager, wait_for, wait_running
+from tests.console.helpers import LOOPBACK, tiny_manager, wait_for, wait_running
 
 
 @pytest.fixture(scope="package")
@@ -21,7 +21,7 @@ def live(console_root):
     """(client, manager) with a run live; its first episode has finished."""
     manager = tiny_manager(console_root)
     app = create_app(manager, ServerSettings(), with_viewer=False)
-    with TestClient(app) as client:
+    with TestClient(app, base_url=LOOPBACK) as client:
         manager.start(StartRequest(budget_minutes=30, name="live"))
         wait_running(manager)
         wait_for(lambda: manager.status().get("episode", 0) >= 1, 60)

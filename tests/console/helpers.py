@@ -12,6 +12,8 @@ from console.server.live_env import LiveEnv
 from graft_core.checkpoint import PriorModel, save_prior
 from tests.tiny_config import tiny_run_config
 
+LOOPBACK = "http://127.0.0.1:8000"  # the address a local browser uses; TestClient's default host is refused
+
 EPISODE_STEPS = 25
 # Learning starts after two short episodes, publishes often and runs the grounding update every other iteration.
 OVERRIDES = {

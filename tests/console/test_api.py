@@ -11,7 +11,7 @@ from console.server.app import create_app
 from console.server.settings import ServerSettings
 from graft_core.episode_log import read_episode, read_proposals
 from graft_core.replay.windows import frame_key
-from tests.console.helpers import blocked_in_hold, tiny_manager, wait_for
+from tests.console.helpers import LOOPBACK, blocked_in_hold, tiny_manager, wait_for
 
 ALICE, BOB = {"X-Graft-Owner": "alice"}, {"X-Graft-Owner": "bob"}
 
@@ -351,6 +351,30 @@ def test_token_guards_data_and_control(tmp_path):
             assert '"status"' in ws.receive_text()
 
 
+def test_a_loopback_console_refuses_other_sites_and_rebound_names(tmp_path):
+    manager = tiny_manager(tmp_path)
+    with TestClient(create_app(manager, ServerSettings(), with_viewer=False), base_url=LOOPBACK) as client:
+        assert client.get("/api/status").status_code == 200
+        status_ws = LOOPBACK.replace("http", "ws") + "/ws"  # TestClient's relative WebSocket URLs name "testserver"
+        viser_page = {"Origin": "http://127.0.0.1:8080"}  # the 3D view posts from its own loopback port
+        assert client.post("/api/control/take-over", headers=viser_page).status_code == 409  # allowed: no live run
+        attacks = (
+            {"Origin": "https://evil.example"},  # a cross-site form post or fetch
+            {"Origin": "null"},  # a sandboxed or file page
+            {"Host": "evil.example:8000"},  # a DNS-rebound name that resolves to 127.0.0.1
+        )
+        for headers in attacks:
+            response = client.post("/api/control/take-over", headers=headers)
+            assert response.status_code == 403 and "loopback" in detail(response), headers
+            assert client.get("/api/runs", headers=headers).status_code == 403
+            with pytest.raises(WebSocketDisconnect):
+                with client.websocket_connect(status_ws, headers=headers) as ws:
+                    ws.receive_text()
+        assert client.get("/api/health", headers=attacks[0]).status_code == 200  # liveness stays open
+        with client.websocket_connect(status_ws, headers={"Origin": "http://localhost:8000"}) as ws:
+            assert '"status"' in ws.receive_text()
+
+
 def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_from_it(tmp_path):
     from console.run_manager import StartRequest
     from console.training import trained_policy
@@ -380,7 +404,7 @@ def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_fr
 
 def test_control_without_a_live_run(tmp_path):
     manager = tiny_manager(tmp_path)
-    with TestClient(create_app(manager, ServerSettings(), with_viewer=False)) as client:
+    with TestClient(create_app(manager, ServerSettings(), with_viewer=False), base_url=LOOPBACK) as client:
         response = client.post("/api/control/take-over")
         assert response.status_code == 409 and "no live run" in detail(response)
         assert client.post("/api/run/pause").status_code == 409
