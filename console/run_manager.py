@@ -347,6 +347,8 @@ class RunManager:
             episodes = spec_path.parent / "episodes"
             count = len(list(episodes.glob("*.mcap"))) if episodes.is_dir() else 0
             name = spec_path.parent.name
+            if not RUN_NAME.match(name):
+                continue  # a folder the API could not open by name
             live = self.state if name == self.name else "stopped"
             runs.append(
                 {"name": name, "task": spec.get("task"), "method": spec.get("method"), "episodes": count, "state": live}

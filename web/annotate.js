@@ -21,7 +21,7 @@ async function loadRuns() {
 
 async function loadEpisodes(wanted) {
   ann.run = $("run").value; ann.kind = $("kind").value;
-  $("episode").innerHTML = "";
+  $("episode").replaceChildren();
   if (!ann.run) return;
   const data = await GRAFT.api(`/api/runs/${encodeURIComponent(ann.run)}/${ann.kind}`);
   for (const e of data.episodes) $("episode").add(new Option(`${e.name} (${e.length} steps, ${e.proposal_frames} masked)`, e.name));
@@ -37,18 +37,25 @@ async function loadEpisode() {
   const props = await GRAFT.api(base() + "/proposals");
   ann.loaded = props.frames; ann.revision = props.revision; ann.edits = {}; ann.images = {};
   $("frame").max = ann.info.frames - 1;
-  $("regions").innerHTML = "";
+  $("regions").replaceChildren();
   for (let k = 0; k < ann.info.max_proposals; k++) {
     const c = COLOURS[k % COLOURS.length];
-    $("regions").insertAdjacentHTML("beforeend",
-      `<label><input type="radio" name="region" value="${k}" ${k === 0 ? "checked" : ""}>` +
-      `<span class="swatch" style="background:rgb(${c})"></span> ${k}</label>`);
+    const label = $("regions").appendChild(document.createElement("label"));
+    const radio = label.appendChild(document.createElement("input"));
+    Object.assign(radio, { type: "radio", name: "region", value: String(k), checked: k === 0 });
+    const swatch = label.appendChild(document.createElement("span"));
+    swatch.className = "swatch";
+    swatch.style.background = `rgb(${c})`;
+    label.append(` ${k}`);
   }
   document.querySelectorAll("input[name=region]").forEach((el) => el.onchange = () => { ann.region = +el.value; });
-  $("views").innerHTML = "";
+  $("views").replaceChildren();
   for (const view of ann.info.views) {
-    $("views").insertAdjacentHTML("beforeend",
-      `<div><div>${view}</div><canvas id="canvas-${view}" width="${DISPLAY}" height="${DISPLAY}"></canvas></div>`);
+    // View names come from the episode log: set as text and attributes, never parsed as markup.
+    const box = $("views").appendChild(document.createElement("div"));
+    box.appendChild(document.createElement("div")).textContent = view;
+    const canvas = box.appendChild(document.createElement("canvas"));
+    Object.assign(canvas, { id: `canvas-${view}`, width: DISPLAY, height: DISPLAY });
     wireCanvas(view);
   }
   await setFrame(0);

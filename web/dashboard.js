@@ -35,14 +35,24 @@ async function init() {
 
 async function refreshRuns() {
   const runs = await GRAFT.api("/api/runs");
-  $("runs").innerHTML = "";
+  $("runs").replaceChildren();
   for (const r of runs) {
+    // Text nodes only: run names come from folder names and specs from files, neither is markup.
     const tr = document.createElement("tr");
-    tr.innerHTML = `<td>${r.name}</td><td>${r.task}</td><td>${r.method}</td><td>${r.episodes}</td><td>${r.state}</td>` +
-      `<td><a href="episodes.html?run=${encodeURIComponent(r.name)}">episodes</a> · ` +
-      `<a href="annotate.html?run=${encodeURIComponent(r.name)}">masks</a></td>`;
+    for (const value of [r.name, r.task, r.method, r.episodes, r.state]) {
+      tr.appendChild(document.createElement("td")).textContent = String(value);
+    }
+    const links = tr.appendChild(document.createElement("td"));
+    links.append(link("episodes", "episodes.html", r.name), " · ", link("masks", "annotate.html", r.name));
     $("runs").appendChild(tr);
   }
+}
+
+function link(text, page, run) {
+  const a = document.createElement("a");
+  a.href = `${page}?run=${encodeURIComponent(run)}`;
+  a.textContent = text;
+  return a;
 }
 
 function statusSocket() {
@@ -65,7 +75,13 @@ function renderStatus(s) {
     ["learner steps/s", fmt(l.steps_per_s)], ["cache hit rate", fmt(l["cache/hit_rate"])],
     ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
   ];
-  $("status").innerHTML = rows.map(([k, v]) => `<div>${k}</div><div id="st-${k.split(" ")[0]}">${v}</div>`).join("");
+  $("status").replaceChildren(...rows.flatMap(([k, v]) => {
+    const key = document.createElement("div"), value = document.createElement("div");
+    key.textContent = k;
+    value.id = `st-${k.split(" ")[0]}`;
+    value.textContent = v;  // the state line may carry an error message: text, never markup
+    return [key, value];
+  }));
   const mine = s.driver === GRAFT.owner;
   if (!mine && typeof s.gripper === "number") gripper = s.gripper;
   $("take").disabled = s.driver !== null && s.driver !== undefined;

@@ -139,3 +139,29 @@ def test_download_mcap_and_read_it_back(console, browser, dashboard, tmp_path):
     assert record.actions.shape[1] == 7 and len(record.observations) == record.actions.shape[0] + 1
     screenshot(page, "episodes")
     page.close()
+
+
+def test_text_from_files_is_never_parsed_as_markup(console, browser, dashboard):
+    """A run's spec and an episode's failure mode come from files anyone could hand a researcher."""
+    import json
+    import shutil
+
+    runs_dir = console.manager.config.runs_dir
+    hostile = runs_dir / "hostile"
+    (hostile / "episodes").mkdir(parents=True)
+    markup = '<img src=x id="injected">'
+    (hostile / "run.json").write_text(json.dumps({"task": markup, "method": markup}))
+    (runs_dir / "<b>odd").mkdir()  # a folder name no run could have is not listed
+    (runs_dir / "<b>odd" / "run.json").write_text("{}")
+    try:
+        page = browser.new_page()
+        page.goto(console.url + "/index.html")
+        row = page.locator("#runs tr", has_text="hostile")
+        row.wait_for(timeout=15_000)
+        assert row.locator("td").nth(1).inner_text() == markup
+        assert page.locator("#injected").count() == 0
+        assert page.locator("#runs b").count() == 0 and "odd" not in page.locator("#runs").inner_text()
+        page.close()
+    finally:
+        shutil.rmtree(hostile)
+        shutil.rmtree(runs_dir / "<b>odd")
