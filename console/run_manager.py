@@ -90,7 +90,7 @@ class RunManager:
     def start(self, request: StartRequest) -> dict:
         self._check_request(request)
         name = request.name or f"{request.task}-{request.method}-{time.strftime('%Y%m%d-%H%M%S')}"
-        if not RUN_NAME.match(name):
+        if not RUN_NAME.fullmatch(name):
             raise RunError(f"run name {name!r}: use 1-64 letters, digits, '_', '.' or '-'", 422)
         with self._lock:
             if self.state in ("starting", "running", "paused", "stopping"):
@@ -340,15 +340,17 @@ class RunManager:
     def list_runs(self) -> list[dict]:
         runs = []
         for spec_path in sorted(self.config.runs_dir.glob("*/run.json")):
+            name = spec_path.parent.name
+            if not RUN_NAME.fullmatch(name):
+                continue  # a folder the API could not open by name
             try:
                 spec = json.loads(spec_path.read_text())
             except (OSError, ValueError):
                 continue
+            if not isinstance(spec, dict):
+                continue
             episodes = spec_path.parent / "episodes"
             count = len(list(episodes.glob("*.mcap"))) if episodes.is_dir() else 0
-            name = spec_path.parent.name
-            if not RUN_NAME.match(name):
-                continue  # a folder the API could not open by name
             live = self.state if name == self.name else "stopped"
             runs.append(
                 {"name": name, "task": spec.get("task"), "method": spec.get("method"), "episodes": count, "state": live}
@@ -356,7 +358,7 @@ class RunManager:
         return runs
 
     def run_dir(self, name: str) -> Path:
-        if not RUN_NAME.match(name):
+        if not RUN_NAME.fullmatch(name):
             raise RunError(f"bad run name {name!r}", 422)
         path = self.config.runs_dir / name
         if not (path / "run.json").is_file():

@@ -99,7 +99,7 @@ async function frameImage(t, view) {
     ann.images[key] = new Promise((resolve) => {
       const img = new Image();
       img.onload = () => resolve(img);
-      img.src = GRAFT.withToken(`${base()}/frames/${t}/${view}.png`);
+      img.src = GRAFT.withToken(`${base()}/frames/${t}/${encodeURIComponent(view)}.png`);
     });
   }
   return ann.images[key];

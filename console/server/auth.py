@@ -41,16 +41,22 @@ def _hostname(value: str) -> str | None:
 
 
 def loopback_origin_ok(headers) -> bool:
-    """The Host names a loopback address, and the Origin (sent by browsers on cross-origin and unsafe
-    requests) is absent or a loopback page."""
-    host = _hostname(headers.get("host", ""))
+    """The Host names a loopback address, and the request comes from the console's own pages: an Origin,
+    when a browser sends one, is this very host and port, and Sec-Fetch-Site (sent by current browsers
+    even on a cross-site <img> GET, which carries no Origin) is absent, same-origin or none (typed URL)."""
+    host_header = headers.get("host", "")
+    host = _hostname(host_header)
     if host is None or not is_loopback(host):
+        return False
+    if headers.get("sec-fetch-site", "same-origin") not in ("same-origin", "none"):
         return False
     origin = headers.get("origin")
     if origin is None:
         return True
-    origin_host = _hostname(origin)
-    return origin_host is not None and is_loopback(origin_host)
+    try:
+        return urlsplit(origin).netloc.lower() == host_header.lower()
+    except ValueError:
+        return False
 
 
 def request_allowed(expected: str | None, headers, query) -> bool:
@@ -64,19 +70,24 @@ def require_token(request: Request) -> None:
     if settings.token is None and not loopback_origin_ok(request.headers):
         raise HTTPException(
             403, "this console listens on loopback: open it at http://127.0.0.1 or localhost, not from another site"
-        )
+        )  # behind a proxy that rewrites Host, start the console with --token instead
     if not request_allowed(settings.token, request.headers, request.query_params):
         raise HTTPException(401, "this console needs its access token (printed at start): send it as a Bearer token")
 
 
-async def websocket_token_ok(websocket: WebSocket) -> bool:
+async def websocket_refusal(websocket: WebSocket) -> tuple[int, str] | None:
+    """(close code, reason) when this WebSocket may not open, else None."""
     expected = websocket.app.state.settings.token
-    return request_allowed(expected, websocket.headers, websocket.query_params)
+    if request_allowed(expected, websocket.headers, websocket.query_params):
+        return None
+    if expected is None:
+        return 4403, "loopback console: open it from 127.0.0.1 or localhost"
+    return 4401, "token required"
 
 
 def owner_of(request: Request) -> str:
     """Who is asking: the `X-Graft-Owner` header (one per browser tab), else "api"."""
     owner = request.headers.get("x-graft-owner", "api")
-    if not OWNER.match(owner):
+    if not OWNER.fullmatch(owner):
         raise HTTPException(422, "X-Graft-Owner: 1-64 letters, digits or _ . : -")
     return owner

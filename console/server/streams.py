@@ -14,7 +14,7 @@ import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from PIL import Image
 
-from console.server.auth import websocket_token_ok
+from console.server.auth import websocket_refusal
 
 router = APIRouter()
 STATUS_PERIOD_S = 0.5
@@ -36,8 +36,8 @@ def _json_default(value):
 
 @router.websocket("/ws")
 async def status_stream(websocket: WebSocket) -> None:
-    if not await websocket_token_ok(websocket):
-        await websocket.close(code=4401, reason="token required")
+    if refusal := await websocket_refusal(websocket):
+        await websocket.close(code=refusal[0], reason=refusal[1])
         return
     await websocket.accept()
     manager = websocket.app.state.manager
@@ -53,8 +53,8 @@ async def status_stream(websocket: WebSocket) -> None:
 @router.websocket("/ws/cameras")
 async def camera_stream(websocket: WebSocket) -> None:
     """One JSON message per new frame: {seq, wall_time, attention_kind, views: {view: base64 JPEG}}."""
-    if not await websocket_token_ok(websocket):
-        await websocket.close(code=4401, reason="token required")
+    if refusal := await websocket_refusal(websocket):
+        await websocket.close(code=refusal[0], reason=refusal[1])
         return
     await websocket.accept()
     stream = websocket.app.state.camera_stream

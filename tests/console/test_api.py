@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -354,25 +356,48 @@ def test_token_guards_data_and_control(tmp_path):
 def test_a_loopback_console_refuses_other_sites_and_rebound_names(tmp_path):
     manager = tiny_manager(tmp_path)
     with TestClient(create_app(manager, ServerSettings(), with_viewer=False), base_url=LOOPBACK) as client:
-        assert client.get("/api/status").status_code == 200
         status_ws = LOOPBACK.replace("http", "ws") + "/ws"  # TestClient's relative WebSocket URLs name "testserver"
-        viser_page = {"Origin": "http://127.0.0.1:8080"}  # the 3D view posts from its own loopback port
-        assert client.post("/api/control/take-over", headers=viser_page).status_code == 409  # allowed: no live run
+        assert client.get("/api/status").status_code == 200
+        own_page = {"Origin": LOOPBACK, "Sec-Fetch-Site": "same-origin"}
+        assert client.post("/api/control/take-over", headers=own_page).status_code == 409  # allowed: no live run
         attacks = (
             {"Origin": "https://evil.example"},  # a cross-site form post or fetch
+            {"Origin": "http://127.0.0.1:8888"},  # another local server's page (a notebook, a saved file)
             {"Origin": "null"},  # a sandboxed or file page
+            {"Sec-Fetch-Site": "cross-site"},  # an <img> or <script> GET from another site sends no Origin
             {"Host": "evil.example:8000"},  # a DNS-rebound name that resolves to 127.0.0.1
         )
         for headers in attacks:
             response = client.post("/api/control/take-over", headers=headers)
             assert response.status_code == 403 and "loopback" in detail(response), headers
             assert client.get("/api/runs", headers=headers).status_code == 403
-            with pytest.raises(WebSocketDisconnect):
+            with pytest.raises(WebSocketDisconnect) as refused:
                 with client.websocket_connect(status_ws, headers=headers) as ws:
                     ws.receive_text()
+            assert refused.value.code == 4403 and "loopback" in refused.value.reason
         assert client.get("/api/health", headers=attacks[0]).status_code == 200  # liveness stays open
-        with client.websocket_connect(status_ws, headers={"Origin": "http://localhost:8000"}) as ws:
+        forwarded = {"Host": "localhost:9000", "Origin": "http://localhost:9000"}  # an SSH forward to another port
+        assert client.get("/api/status", headers=forwarded).status_code == 200
+        with client.websocket_connect(status_ws, headers={"Origin": LOOPBACK}) as ws:
             assert '"status"' in ws.receive_text()
+        for ipv6 in ({"Host": "[::1]:8000"}, {"Host": "[::1]:8000", "Origin": "http://[::1]:8000"}):
+            assert client.get("/api/status", headers=ipv6).status_code == 200
+
+
+def test_runs_listing_skips_folders_it_cannot_serve(tmp_path, live):
+    client, manager = live
+    runs_dir = manager.config.runs_dir
+    for name, spec in (("not-an-object", "[1, 2]"), ("bad json", "{"), ("fine\n", "{}")):
+        (runs_dir / name).mkdir(exist_ok=True)
+        (runs_dir / name / "run.json").write_text(spec)
+    try:
+        response = client.get("/api/runs")
+        assert response.status_code == 200
+        names = [r["name"] for r in response.json()]
+        assert "live" in names and not {"not-an-object", "bad json", "fine\n"} & set(names)
+    finally:
+        for name in ("not-an-object", "bad json", "fine\n"):
+            shutil.rmtree(runs_dir / name)
 
 
 def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_from_it(tmp_path):
