@@ -204,10 +204,11 @@ def adaptation_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     lines = [
         "Per cell: autonomous successes / episodes in training on the prior's weights (before the first "
         "publication) and on the learner's (after it), and the frozen evaluation's success with its most "
-        "common failure modes.",
+        "common failure modes. bf16: whether the machine ran the prefix's forward passes in bf16 (faster, so "
+        "more updates in the same robot time; not recorded by the earliest cells).",
         "",
-        "| Task | Method | Seed | Learner updates | Before | After | Frozen evaluation |",
-        "|---|---|---|---|---|---|---|",
+        "| Task | Method | Seed | bf16 | Learner updates | Before | After | Frozen evaluation |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         path = cell_dir(cfg, c["task"], c["method"], c["seed"]) / "metrics.jsonl"
@@ -216,8 +217,10 @@ def adaptation_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
         evaluation = f"{round(c['eval_success_rate'] * n_eval)}/{n_eval}"
         if c.get("eval_failure_modes"):
             evaluation += f" ({_failure_summary(c['eval_failure_modes'])})"
+        machine = c.get("machine")
+        bf16 = "n/r" if not machine else ("yes" if machine["bf16"] else "no")
         lines.append(
-            f"| {SHORT.get(c['task'], c['task'])} | {c['method']} | {c['seed']} | {c['learner_updates']} "
+            f"| {SHORT.get(c['task'], c['task'])} | {c['method']} | {c['seed']} | {bf16} | {c['learner_updates']} "
             f"| {before_after} | {evaluation} |"
         )
     return "\n".join(lines)

@@ -105,11 +105,14 @@ def test_per_cell_table_splits_training_at_the_first_publication(tmp_path):
         **_cell("rl-cp", "liquid_transfer", 0, 1, 0.2, updates=120),
         "eval_episodes": 50,
         "eval_failure_modes": {"timeout": 5, "collision": 30, "misalignment": 4, "premature release": 1},
+        "machine": {"cpu": "AMD EPYC", "cores": 2, "bf16": False},
     }
     no_log = {**_cell("graft", "liquid_transfer", 0, 0, 0.0), "eval_episodes": 50, "eval_failure_modes": {}}
     table = adaptation_table(cfg, [cell, no_log]).splitlines()
-    assert table[-2] == "| PL | rl-cp | 0 | 120 | 2 / 3 | 1 / 4 | 10/50 (collision 30, timeout 5, misalignment 4) |"
-    assert table[-1] == "| PL | graft | 0 | 300 | n/a | n/a | 0/50 |"
+    assert (
+        table[-2] == "| PL | rl-cp | 0 | no | 120 | 2 / 3 | 1 / 4 | 10/50 (collision 30, timeout 5, misalignment 4) |"
+    )
+    assert table[-1] == "| PL | graft | 0 | n/r | 300 | n/a | n/a | 0/50 |"
 
 
 def test_overall_pairs_tasks_by_seed_and_skips_seeds_missing_a_task(tmp_path):
