@@ -159,6 +159,10 @@ class LearnerConfig:
     # False (not the paper): the actor's Q term gets no gradient through the chunk's rotation components
     # (3-5 of the 7), for experts that barely rotate, whose replay cannot tell the critics what a tilt does.
     q_through_rotation: bool = True
+    # True (not the paper): the actor's Q term loses the part of dQ/da shared by the whole batch, keeping
+    # only how the critics' preference differs from state to state. A fresh critic's action gradient is
+    # nearly one direction everywhere (coherence about 0.9), which Adam turns into full-size steps.
+    q_centred_gradient: bool = False
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0

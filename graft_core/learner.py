@@ -59,6 +59,24 @@ def without_rotation_grad(actions: Tensor) -> Tensor:
     )
 
 
+class _CentreBatchGradient(torch.autograd.Function):
+    """Identity forward; backward removes the gradient's mean over the batch (dim 0)."""
+
+    @staticmethod
+    def forward(ctx, actions: Tensor) -> Tensor:
+        return actions.view_as(actions)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        return grad - grad.mean(dim=0, keepdim=True)
+
+
+def with_centred_grad(actions: Tensor) -> Tensor:
+    """actions (B, H, A) with the same values; the gradient flowing back is centred over the batch, so
+    sum_b dL/da_b = 0: only the state-to-state differences of the critics' action gradient remain."""
+    return _CentreBatchGradient.apply(actions)
+
+
 def make_prefix_source(
     policy: GraftPolicy, buffers: ReplayBuffers, cfg: RunConfig, device: str = "cpu"
 ) -> PrefixSource:
@@ -237,6 +255,8 @@ class Learner:
             gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
         q_actions = out.actions if lcfg.q_through_rotation else without_rotation_grad(out.actions)
+        if lcfg.q_centred_gradient:
+            q_actions = with_centred_grad(q_actions)
         q_pi = self.critic(
             self.critic_obs(prefix_s), self._critic_state(state_s), self._critic_actions(q_actions)
         )  # (C, B)

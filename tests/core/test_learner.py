@@ -283,3 +283,30 @@ def test_q_through_rotation_off_routes_the_actors_q_chunk_through_the_stop(monke
     assert len(calls) == 1 and calls[0][-1] == 7
     # The same values on the first step (only gradients differ), so the loss is unchanged.
     assert off_metrics["actor/loss"] == pytest.approx(on_metrics["actor/loss"], abs=1e-6)
+
+
+def test_centred_gradient_keeps_values_and_removes_the_batch_mean():
+    from graft_core.learner import with_centred_grad
+
+    actions = torch.randn(4, 3, 7, requires_grad=True)
+    out = with_centred_grad(actions)
+    assert torch.equal(out, actions)
+    weights = torch.randn(4, 3, 7)
+    (out * weights).sum().backward()
+    assert torch.allclose(actions.grad, weights - weights.mean(dim=0, keepdim=True))
+    assert torch.allclose(actions.grad.sum(dim=0), torch.zeros(3, 7), atol=1e-6)
+
+
+def test_q_centred_gradient_routes_the_actors_q_chunk_through_the_centring(monkeypatch):
+    import graft_core.learner as learner_module
+
+    calls = []
+    real = learner_module.with_centred_grad
+    monkeypatch.setattr(learner_module, "with_centred_grad", lambda a: calls.append(a.shape) or real(a))
+    cfg = tiny_run_config("rl-cp")
+    on_metrics = _learner(cfg).step().metrics
+    assert calls == []  # the paper's default
+    centred = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, q_centred_gradient=True))
+    centred_metrics = _learner(centred).step().metrics
+    assert len(calls) == 1 and calls[0][-1] == 7
+    assert centred_metrics["actor/loss"] == pytest.approx(on_metrics["actor/loss"], abs=1e-6)
