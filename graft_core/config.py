@@ -129,6 +129,10 @@ class ReplayConfig:
     # Not the paper: every window of an autonomous success (no intervention) also enters the demo buffer,
     # so L_BC imitates the policy's own successes (self-imitation) beside the demonstrations.
     successes_to_demo: bool = False
+    # Not the paper (0: the demo half is uniform over the demo buffer): this share of the demo half comes
+    # from the recorded demonstrations alone, so a person's windows, which soon outnumber them, do not
+    # crowd them out of L_BC.
+    recorded_demo_share: float = 0.0
 
 
 @dataclass(frozen=True)

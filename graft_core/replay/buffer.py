@@ -37,6 +37,7 @@ class WindowBuffer:
         self._windows: list[Window] = []
         self._by_obs: dict[FrameKey, list[int]] = {}
         self._proposal_idx: list[int] = []
+        self._recorded_idx: list[int] = []  # windows of recorded demonstrations (not a person's corrections)
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -46,7 +47,12 @@ class WindowBuffer:
     def proposal_valid_count(self) -> int:
         return len(self._proposal_idx)
 
-    def add(self, windows: Iterable[Window]) -> None:
+    @property
+    def recorded_count(self) -> int:
+        return len(self._recorded_idx)
+
+    def add(self, windows: Iterable[Window], recorded: bool = False) -> None:
+        """`recorded`: the windows come from a recorded demonstration."""
         with self._lock:
             for w in windows:
                 i = len(self._windows)
@@ -54,11 +60,18 @@ class WindowBuffer:
                 self._by_obs.setdefault(w.obs_key, []).append(i)
                 if w.proposal_key is not None:
                     self._proposal_idx.append(i)
+                if recorded:
+                    self._recorded_idx.append(i)
 
-    def sample(self, n: int, generator: Generator, proposal_only: bool = False) -> list[Window]:
-        """`n` windows drawn uniformly with replacement (from the proposal-valid ones if asked)."""
+    def sample(
+        self, n: int, generator: Generator, proposal_only: bool = False, recorded_only: bool = False
+    ) -> list[Window]:
+        """`n` windows drawn uniformly with replacement (from the proposal-valid ones, or the recorded
+        demonstrations' ones, if asked)."""
+        if proposal_only and recorded_only:
+            raise ValueError("sample from the proposal-valid or the recorded windows, not both")
         with self._lock:
-            pool = self._proposal_idx if proposal_only else None
+            pool = self._proposal_idx if proposal_only else self._recorded_idx if recorded_only else None
             high = len(pool) if pool is not None else len(self._windows)
             if high == 0:
                 raise ValueError("cannot sample from an empty buffer")
@@ -113,7 +126,7 @@ class ReplayBuffers:
         """Every window of a recorded demonstration goes to the demo buffer; returns their number."""
         windows = self._windows(episode)
         self.frames.add_episode(episode)  # frames first: a sampled window always finds its frames
-        self.demo.add(windows)
+        self.demo.add(windows, recorded=True)
         return len(windows)
 
     def add_online_episode(self, episode: EpisodeRecord) -> int:

@@ -29,7 +29,9 @@ def sample_balanced(buffers: ReplayBuffers, batch_size: int, generator: Generato
             "(ReplayBuffers.add_demonstration) or intervention windows before learning"
         )
     online = buffers.online.sample(n_online, generator)
-    demo = buffers.demo.sample(n_demo, generator) if n_demo > 0 else []
+    n_recorded = round(buffers.config.recorded_demo_share * n_demo) if buffers.demo.recorded_count else 0
+    demo = buffers.demo.sample(n_recorded, generator, recorded_only=True) if n_recorded > 0 else []
+    demo += buffers.demo.sample(n_demo - n_recorded, generator) if n_demo > n_recorded else []
     return make_batch(buffers, online + demo, [False] * n_online + [True] * n_demo)
 
 

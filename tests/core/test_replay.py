@@ -287,6 +287,28 @@ def test_balanced_sampling_proportions_shapes_and_values(batch_size):
     assert demo_eps <= {"demo", "on1"}  # on1's intervention windows are demo windows too
 
 
+def test_recorded_demo_share_keeps_the_demonstrations_in_the_demo_half():
+    rb = ReplayBuffers(ReplayConfig(horizon=H, recorded_demo_share=0.5), num_views=V, max_proposals=K, num_patches=P)
+    rb.add_demonstration(make_episode("demo", 12, terminated=True, success=True, demo=True))  # 12 windows
+    for i in range(4):  # a person's corrections: many more demo-buffer windows than the demonstration's
+        rb.add_online_episode(make_episode(f"on{i}", 60, terminated=True, interventions=tuple(range(10, 60))))
+    assert rb.demo.recorded_count == 12 and rb.num_demo > 10 * 12
+    batch = sample_balanced(rb, 64, torch.Generator().manual_seed(0))
+    demo_rows = [k[0] for k in batch.obs_keys[32:]]
+    assert demo_rows[:16] == ["demo"] * 16  # the recorded share, drawn first
+    assert demo_rows[16:].count("demo") < 8  # the rest uniform over the buffer, where corrections dominate
+    assert batch.from_demo.tolist() == [False] * 32 + [True] * 32
+
+    paper = buffers()  # share 0, the paper: uniform over the whole demo buffer, as before
+    paper.add_demonstration(make_episode("demo", 12, terminated=True, success=True, demo=True))
+    for i in range(4):
+        paper.add_online_episode(make_episode(f"on{i}", 60, terminated=True, interventions=tuple(range(10, 60))))
+    uniform = sample_balanced(paper, 64, torch.Generator().manual_seed(0))
+    assert [k[0] for k in uniform.obs_keys[32:]].count("demo") < 8
+    with pytest.raises(ValueError, match="not both"):
+        rb.demo.sample(4, torch.Generator(), proposal_only=True, recorded_only=True)
+
+
 def test_balanced_sampling_is_reproducible_with_a_seed():
     rb = _filled_buffers()
     for make_gen in (lambda: torch.Generator().manual_seed(5), lambda: np.random.default_rng(5)):
