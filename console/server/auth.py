@@ -59,29 +59,29 @@ def loopback_origin_ok(headers) -> bool:
         return False
 
 
-def request_allowed(expected: str | None, headers, query) -> bool:
-    if expected is None:
-        return loopback_origin_ok(headers)
-    return token_ok(expected, presented_token(headers, query))
+LOOPBACK_REFUSAL = "this console listens on loopback: open it at http://127.0.0.1 or localhost, not from another site"
 
 
 def require_token(request: Request) -> None:
+    """Without a token: the loopback Host/Origin check (403); with one: the token (401)."""
     settings = request.app.state.settings
-    if settings.token is None and not loopback_origin_ok(request.headers):
-        raise HTTPException(
-            403, "this console listens on loopback: open it at http://127.0.0.1 or localhost, not from another site"
-        )  # behind a proxy that rewrites Host, start the console with --token instead
-    if not request_allowed(settings.token, request.headers, request.query_params):
+    if settings.token is None:
+        if not loopback_origin_ok(request.headers):
+            # Behind a proxy that rewrites Host, start the console with --token instead.
+            raise HTTPException(403, LOOPBACK_REFUSAL)
+    elif not token_ok(settings.token, presented_token(request.headers, request.query_params)):
         raise HTTPException(401, "this console needs its access token (printed at start): send it as a Bearer token")
 
 
 async def websocket_refusal(websocket: WebSocket) -> tuple[int, str] | None:
-    """(close code, reason) when this WebSocket may not open, else None."""
+    """(close code, reason) when this WebSocket may not open, else None; the same checks as require_token."""
     expected = websocket.app.state.settings.token
-    if request_allowed(expected, websocket.headers, websocket.query_params):
-        return None
     if expected is None:
+        if loopback_origin_ok(websocket.headers):
+            return None
         return 4403, "loopback console: open it from 127.0.0.1 or localhost"
+    if token_ok(expected, presented_token(websocket.headers, websocket.query_params)):
+        return None
     return 4401, "token required"
 
 

@@ -269,20 +269,24 @@ def test_without_rotation_grad_keeps_values_and_stops_only_the_rotations_gradien
     assert torch.equal(actions.grad, expected.expand(2, 3, 7))
 
 
-def test_q_through_rotation_off_routes_the_actors_q_chunk_through_the_stop(monkeypatch):
+@pytest.mark.parametrize(
+    "wrapper, setting, value",
+    [("without_rotation_grad", "q_through_rotation", False), ("with_centred_grad", "q_centred_gradient", True)],
+)
+def test_q_chunk_options_route_the_actors_q_chunk_through_their_wrapper(monkeypatch, wrapper, setting, value):
     import graft_core.learner as learner_module
 
     calls = []
-    real = learner_module.without_rotation_grad
-    monkeypatch.setattr(learner_module, "without_rotation_grad", lambda a: calls.append(a.shape) or real(a))
+    real = getattr(learner_module, wrapper)
+    monkeypatch.setattr(learner_module, wrapper, lambda a: calls.append(a.shape) or real(a))
     cfg = tiny_run_config("rl-cp")
     on_metrics = _learner(cfg).step().metrics
-    assert calls == []  # the paper's default: Q's gradient reaches every component
-    off = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, q_through_rotation=False))
-    off_metrics = _learner(off).step().metrics
+    assert calls == []  # the paper's default: Q's gradient reaches every component unchanged
+    changed = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, **{setting: value}))
+    changed_metrics = _learner(changed).step().metrics
     assert len(calls) == 1 and calls[0][-1] == 7
     # The same values on the first step (only gradients differ), so the loss is unchanged.
-    assert off_metrics["actor/loss"] == pytest.approx(on_metrics["actor/loss"], abs=1e-6)
+    assert changed_metrics["actor/loss"] == pytest.approx(on_metrics["actor/loss"], abs=1e-6)
 
 
 def test_centred_gradient_keeps_values_and_removes_the_batch_mean():
@@ -295,18 +299,3 @@ def test_centred_gradient_keeps_values_and_removes_the_batch_mean():
     (out * weights).sum().backward()
     assert torch.allclose(actions.grad, weights - weights.mean(dim=0, keepdim=True))
     assert torch.allclose(actions.grad.sum(dim=0), torch.zeros(3, 7), atol=1e-6)
-
-
-def test_q_centred_gradient_routes_the_actors_q_chunk_through_the_centring(monkeypatch):
-    import graft_core.learner as learner_module
-
-    calls = []
-    real = learner_module.with_centred_grad
-    monkeypatch.setattr(learner_module, "with_centred_grad", lambda a: calls.append(a.shape) or real(a))
-    cfg = tiny_run_config("rl-cp")
-    on_metrics = _learner(cfg).step().metrics
-    assert calls == []  # the paper's default
-    centred = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, q_centred_gradient=True))
-    centred_metrics = _learner(centred).step().metrics
-    assert len(calls) == 1 and calls[0][-1] == 7
-    assert centred_metrics["actor/loss"] == pytest.approx(on_metrics["actor/loss"], abs=1e-6)

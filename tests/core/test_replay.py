@@ -287,11 +287,17 @@ def test_balanced_sampling_proportions_shapes_and_values(batch_size):
     assert demo_eps <= {"demo", "on1"}  # on1's intervention windows are demo windows too
 
 
-def test_recorded_demo_share_keeps_the_demonstrations_in_the_demo_half():
-    rb = ReplayBuffers(ReplayConfig(horizon=H, recorded_demo_share=0.5), num_views=V, max_proposals=K, num_patches=P)
-    rb.add_demonstration(make_episode("demo", 12, terminated=True, success=True, demo=True))  # 12 windows
-    for i in range(4):  # a person's corrections: many more demo-buffer windows than the demonstration's
+def _demonstration_beside_corrections(rb: ReplayBuffers) -> ReplayBuffers:
+    """One 12-window demonstration, and four episodes whose person's windows far outnumber it."""
+    rb.add_demonstration(make_episode("demo", 12, terminated=True, success=True, demo=True))
+    for i in range(4):
         rb.add_online_episode(make_episode(f"on{i}", 60, terminated=True, interventions=tuple(range(10, 60))))
+    return rb
+
+
+def test_recorded_demo_share_keeps_the_demonstrations_in_the_demo_half():
+    config = ReplayConfig(horizon=H, recorded_demo_share=0.5)
+    rb = _demonstration_beside_corrections(ReplayBuffers(config, num_views=V, max_proposals=K, num_patches=P))
     assert rb.demo.recorded_count == 12 and rb.num_demo > 10 * 12
     batch = sample_balanced(rb, 64, torch.Generator().manual_seed(0))
     demo_rows = [k[0] for k in batch.obs_keys[32:]]
@@ -299,10 +305,7 @@ def test_recorded_demo_share_keeps_the_demonstrations_in_the_demo_half():
     assert demo_rows[16:].count("demo") < 8  # the rest uniform over the buffer, where corrections dominate
     assert batch.from_demo.tolist() == [False] * 32 + [True] * 32
 
-    paper = buffers()  # share 0, the paper: uniform over the whole demo buffer, as before
-    paper.add_demonstration(make_episode("demo", 12, terminated=True, success=True, demo=True))
-    for i in range(4):
-        paper.add_online_episode(make_episode(f"on{i}", 60, terminated=True, interventions=tuple(range(10, 60))))
+    paper = _demonstration_beside_corrections(buffers())  # share 0, the paper: uniform over the demo buffer
     uniform = sample_balanced(paper, 64, torch.Generator().manual_seed(0))
     assert [k[0] for k in uniform.obs_keys[32:]].count("demo") < 8
     with pytest.raises(ValueError, match="not both"):
