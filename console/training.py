@@ -20,6 +20,7 @@ from tqdm import tqdm
 from console.run_factory import Run, RunSpec, build_run, check_prior
 from graft_core.checkpoint import policy_from_prior
 from graft_core.model.policy import GraftPolicy
+from graft_core.runtime.metrics import read_metrics
 
 LEARNER_CHECKPOINT = "checkpoints/learner.pt"
 BUDGET_FILE = "budget.json"
@@ -55,13 +56,30 @@ def save_learner(run: Run) -> Path:
 
 
 def load_learner(run: Run) -> bool:
+    """Go on from the run's learner checkpoint, if it has one; False when it starts afresh.
+
+    Either way, the versions it publishes from now on are above every version a logged episode used
+    with other weights, so a log's policy version names one set of weights.
+    """
     path = run.run_dir / LEARNER_CHECKPOINT
-    if not path.exists():
-        return False
-    state = torch.load(path, weights_only=False)
-    run.runtime.learner.load_state_dict(state)
-    run.runtime.learner.publish()  # the actor starts from the resumed weights
-    return True
+    learner = run.runtime.learner
+    found = path.exists()
+    if found:
+        learner.load_state_dict(torch.load(path, weights_only=False))
+    learner.version_above(newest_logged_version(run.run_dir))
+    if found:
+        learner.publish()  # the actor starts from the resumed weights
+    return found
+
+
+def newest_logged_version(run_dir: Path) -> int:
+    """The highest policy version a finished episode of the run used (0: the prior, or no episode).
+
+    Read from the metrics rows, which the run factory has reconciled with the episode logs.
+    """
+    path = Path(run_dir) / "metrics.jsonl"
+    rows = read_metrics(path) if path.exists() else []
+    return max((int(r["policy_version"]) for r in rows), default=0)
 
 
 def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:

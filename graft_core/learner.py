@@ -122,6 +122,9 @@ class Learner:
         self.critic_jitter = torch.Generator(device=device).manual_seed(cfg.seed + CRITIC_JITTER_SEED_OFFSET)
         self.sampling = np.random.default_rng(cfg.seed)  # replay draws
         self.iteration = 0
+        # Published version = iteration + offset. A resumed run raises the offset so that no version a
+        # logged episode already used names other weights (see `version_above`).
+        self.version_offset = 0
         self._lock = threading.Lock()  # a checkpoint never sees a half-finished iteration
         self.grounding_on = policy.anchors is not None and cfg.grounding.objective != "none"
 
@@ -297,8 +300,25 @@ class Learner:
         torch.nn.utils.clip_grad_norm_(self.policy.trainable_parameters(), self.cfg.learner.grad_clip)
         self.actor_opt.step()
 
+    @property
+    def version(self) -> int:
+        """The policy version the current weights are published under."""
+        return self.iteration + self.version_offset
+
+    def version_above(self, logged: int) -> None:
+        """Publish under versions above `logged` (the highest a logged episode used) from now on.
+
+        A resumed learner can sit at an earlier iteration than the newest weights the actor used before a
+        crash (their checkpoint was never written); its iterations from there make other weights, so they
+        must not reuse those version numbers. Equal is allowed: version `logged` at this learner's own
+        offset are these very weights.
+        """
+        with self._lock:
+            if self.version < logged:
+                self.version_offset = logged - self.iteration + 1
+
     def publish(self) -> None:
-        self.publisher.publish(self.policy.trainable_state_dict(), version=self.iteration)
+        self.publisher.publish(self.policy.trainable_state_dict(), version=self.version)
 
     def state_dict(self) -> dict:
         """Everything needed to continue learning exactly: weights, targets, optimisers, counters, RNGs.
@@ -312,6 +332,7 @@ class Learner:
         return copy.deepcopy(
             {
                 "iteration": self.iteration,
+                "version_offset": self.version_offset,
                 "policy": self.policy.trainable_state_dict(),
                 "critic": self.critic.state_dict(),
                 "critic_target": self.critic_target.state_dict(),
@@ -338,3 +359,4 @@ class Learner:
             self.critic_jitter.set_state(state["critic_jitter_rng"])
         self.sampling.bit_generator.state = state["sampling_rng"]
         self.iteration = int(state["iteration"])
+        self.version_offset = int(state.get("version_offset", 0))  # 0 in checkpoints from before it

@@ -10,7 +10,7 @@ from torch import Tensor
 
 @dataclass(frozen=True)
 class WeightSnapshot:
-    version: int  # learner iteration at which the weights were published
+    version: int  # the learner iteration at which they were published (plus a resumed run's offset)
     state: dict[str, Tensor]  # detached copies; never mutated after publication
 
 

@@ -143,6 +143,27 @@ def test_state_dict_resumes_exactly():
         torch.testing.assert_close(b.policy.trainable_state_dict()[name], value, atol=1e-6, rtol=0)
 
 
+def test_a_resumed_learner_publishes_above_every_logged_version():
+    cfg = tiny_run_config("graft")  # publish_period = 2
+    a = _learner(cfg, seed=5)
+    a.step()
+    saved = a.state_dict()  # the checkpoint a crash leaves: iteration 1
+    for _ in range(3):
+        a.step()  # the actor ran episodes on version 4, whose checkpoint was never written
+    b = _learner(cfg, seed=5)
+    b.load_state_dict(saved)
+    b.version_above(4)
+    b.publish()
+    assert b.publisher.latest().version == 5, "the resumed weights must not reuse version 4"
+    b.step()  # iteration 2: published every P = 2 iterations, under the offset
+    assert (b.iteration, b.publisher.latest().version) == (2, 6)
+    c = _learner(cfg, seed=5)
+    c.load_state_dict(b.state_dict())  # the offset travels with the checkpoint
+    assert c.version == 6
+    c.version_above(6)  # the newest logged version is this checkpoint's own weights: nothing to skip
+    assert c.version == 6 and c.version_offset == 4
+
+
 @pytest.mark.parametrize("bf16_hardware", [False, True], ids=["no-bf16-hardware", "bf16-hardware"])
 def test_bf16_cache_computes_misses_in_bf16_close_to_fp32(bf16_hardware, monkeypatch):
     monkeypatch.setattr("graft_core.prefix_source.bf16_autocast_is_fast", lambda device_type="cpu": bf16_hardware)
