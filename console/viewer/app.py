@@ -18,6 +18,7 @@ from console.viewer.camera_panel import CameraPanel, populate_camera_panel
 from console.viewer.camera_stream import CameraStream
 from console.viewer.curves_panel import populate_curves_panel
 from console.viewer.intervention_panel import InterventionPanel, populate_intervention_panel
+from console.viewer.origin_guard import guard_origin
 from console.viewer.scene import SceneView
 from console.viewer.status_panel import populate_status_panel
 
@@ -32,6 +33,7 @@ class ConsoleViewer:
         self.manager = manager
         self.stream = stream or CameraStream()
         self.server = viser.ViserServer(host=host, port=port, label="GRAFT console", verbose=False)
+        guard_origin(self.server)
         self.server.gui.configure_theme(control_width="large", dark_mode=False)
         self.status = populate_status_panel(self.server, dashboard_url)
         self.scene = SceneView(self.server)
