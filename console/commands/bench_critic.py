@@ -136,12 +136,13 @@ def evaluation_row(result, label: str) -> dict:
 
 def format_table(rows: list[dict]) -> str:
     lines = [
-        "| critic iterations | coherence | BC alignment | Q policy | Q recorded | Q hover |",
-        "|---|---|---|---|---|---|",
+        "| critic iterations | coherence | BC alignment | Q policy | Q recorded | Q hover "
+        "| Q pull / BC distance (recorded demonstrations) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['iteration']} | {r['coherence']:.3f} | {r['bc_alignment']:+.3f} | {r['q_policy']:.3f} "
-            f"| {r['q_data']:.3f} | {r['q_hover']:.3f} |"
+            f"| {r['q_data']:.3f} | {r['q_hover']:.3f} | {r['q_pull']:.3f} / {r['bc_distance']:.3f} |"
         )
     return "\n".join(lines)

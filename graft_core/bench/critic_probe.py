@@ -12,6 +12,12 @@ fixed probe set of online and demonstration windows:
   chunk, the direction L_BC pulls in. Positive: the critic agrees with the demonstrations there.
 - Q of the policy's chunk, of the recorded chunk, and of the policy's chunk with its arm motion
   (every component but the gripper) set to zero, a hover, on the online rows.
+- Pull sizes on rows of the recorded demonstrations (a third draw, kept apart from the demo rows above,
+  which include a person's corrections): the Q pull lambda_q / (2 lambda_bc) ||g_b|| (`q_pull`) beside
+  the policy's distance to the demonstrated chunk ||a_b - pi(s_b)|| (`bc_distance`). Per state, the
+  actor objective lambda_bc ||a - pi||^2 - lambda_q Q(pi) is stationary where
+  pi - a = lambda_q / (2 lambda_bc) g, so the chunk it settles on lies `q_pull` from the demonstrated
+  one: a pull above the policy's own distance moves it further from the demonstrations than it is.
 
 Dimension legend: B probe rows, H horizon, A action dim.
 """
@@ -35,15 +41,21 @@ GRIPPER = -1  # the last action component is the gripper; the others move the ar
 class ProbeSet:
     batch: WindowBatch
     online_rows: Tensor  # (B,) bool
+    demo_rows: Tensor  # (B,) bool: drawn uniformly from the demo buffer
+    recorded_rows: Tensor  # (B,) bool: drawn from its recorded demonstrations only
 
 
-def probe_set(learner: Learner, per_buffer: int, seed: int = 0) -> ProbeSet:
-    """`per_buffer` windows drawn once from each buffer (online first), kept for every measurement."""
+def probe_set(learner: Learner, per_buffer: int, seed: int = 0, with_recorded: bool = True) -> ProbeSet:
+    """`per_buffer` windows drawn once from each buffer (online first), then (`with_recorded`) as many
+    from the recorded demonstrations, kept for every measurement."""
     rng = np.random.default_rng(seed)
     online = learner.buffers.online.sample(per_buffer, rng)
     demo = learner.buffers.demo.sample(per_buffer, rng)
-    batch = make_batch(learner.buffers, online + demo, [False] * len(online) + [True] * len(demo))
-    return ProbeSet(batch, ~batch.from_demo)
+    recorded = learner.buffers.demo.sample(per_buffer, rng, recorded_only=True) if with_recorded else []
+    groups = [0] * len(online) + [1] * len(demo) + [2] * len(recorded)
+    batch = make_batch(learner.buffers, online + demo + recorded, [g > 0 for g in groups])
+    group = torch.tensor(groups)
+    return ProbeSet(batch, group == 0, group == 1, group == 2)
 
 
 def policy_chunks(learner: Learner, keys: list, seed: int = 0) -> tuple[PrefixOutput, Tensor, Tensor]:
@@ -66,11 +78,12 @@ def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float
     (grad,) = torch.autograd.grad(q_policy.sum(), chunk)  # (B, H, A)
     learner.critic.zero_grad(set_to_none=True)
     flat = grad.flatten(1)  # (B, H*A)
-    online, demo = probe.online_rows, ~probe.online_rows
+    online, demo, recorded = probe.online_rows, probe.demo_rows, probe.recorded_rows
     g_online = flat[online]
     coherence = g_online.mean(0).pow(2).sum() / g_online.pow(2).sum(1).mean().clamp_min(1e-12)
-    bc_direction = (batch.actions - policy_chunk).flatten(1)[demo]  # (B_demo, H*A)
-    alignment = torch.nn.functional.cosine_similarity(flat[demo], bc_direction, dim=1)
+    to_data = (batch.actions - policy_chunk).flatten(1)  # (B, H*A)
+    alignment = torch.nn.functional.cosine_similarity(flat[demo], to_data[demo], dim=1)
+    lambda_ratio = learner.cfg.learner.lambda_q / (2 * learner.cfg.learner.lambda_bc)
     with torch.no_grad():
         hover = policy_chunk.clone()
         hover[..., :GRIPPER] = 0.0
@@ -83,6 +96,8 @@ def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float
         "q_data": float(q_data[online].mean()),
         "q_hover": float(q_hover[online].mean()),
         "grad_norm": float(g_online.norm(dim=1).mean()),
+        "q_pull": float(lambda_ratio * flat[recorded].norm(dim=1).mean()),
+        "bc_distance": float(to_data[recorded].norm(dim=1).mean()),
     }
 
 

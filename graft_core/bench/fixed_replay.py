@@ -32,7 +32,7 @@ def learn_on_fixed_replay(learner: Learner, counts: list[int], evaluate: Callabl
         raise ValueError(f"counts must be ascending, distinct and >= 0, got {counts}")
     if not learner.ready():
         raise ValueError("the replay holds too few online windows for the learner to start")
-    probe = probe_set(learner, per_buffer=64)
+    probe = probe_set(learner, per_buffer=64, with_recorded=False)  # the rows its published figures used
     start_chunks = policy_chunks(learner, probe.batch.obs_keys)[2]  # (B, H, A)
     rows: list[dict] = []
     done = 0

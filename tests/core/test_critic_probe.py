@@ -53,12 +53,16 @@ def test_a_state_independent_critic_is_fully_coherent_and_its_alignment_is_the_c
     state = learner._states(batch.obs_keys)
     with torch.no_grad():
         chunk = learner.policy.act(prefix, state, generator=torch.Generator().manual_seed(0)).actions
-    direction = (batch.actions - chunk).flatten(1)[batch.from_demo]
+    direction = (batch.actions - chunk).flatten(1)[probe.demo_rows]
     expected = torch.nn.functional.cosine_similarity(direction, w[None].expand_as(direction), dim=1).mean()
     assert figures["bc_alignment"] == pytest.approx(float(expected), abs=1e-5)
+    # dQ/da = w on every row; the paper's weights (lambda_q 1, lambda_bc 0.5) make the pull ||w|| itself.
+    assert figures["q_pull"] == pytest.approx(float(w.norm()), rel=1e-5)
+    recorded = (batch.actions - chunk).flatten(1)[probe.recorded_rows]
+    assert figures["bc_distance"] == pytest.approx(float(recorded.norm(dim=1).mean()), rel=1e-5)
     hover = chunk.clone()
     hover[..., :-1] = 0.0
-    online = ~batch.from_demo
+    online = probe.online_rows
     assert figures["q_hover"] == pytest.approx(float((hover.flatten(1) @ w)[online].mean()), abs=1e-4)
 
 
