@@ -117,6 +117,48 @@ def check_settings(path: Path, recorded: object, current: dict) -> None:
         )
 
 
+def protocol(cfg: SuccessBenchConfig) -> dict:
+    """What makes cells comparable beside the prior and the learning settings: budget, sim speed, evaluation."""
+    return {
+        "budget_steps": cfg.budget_steps,
+        "time_compression": cfg.time_compression,
+        "eval_episodes": cfg.eval_episodes,
+    }
+
+
+def check_finished_protocol(path: Path, cell: dict, cfg: SuccessBenchConfig) -> None:
+    """A finished cell made under another budget, sim speed or evaluation size is refused, by name."""
+    recorded = {
+        "budget_steps": (cell.get("budget") or {}).get("env_steps"),
+        "time_compression": cell.get("time_compression"),
+        "eval_episodes": cell.get("eval_episodes"),
+    }
+    _refuse_other_protocol(path, recorded, protocol(cfg))
+
+
+def check_started_protocol(run_dir: Path, cfg: SuccessBenchConfig) -> None:
+    """An interrupted cell resumes only under the budget and sim speed it started with (its budget.json and
+    run.json say them), so a cell stopped part-way is never finished under another budget."""
+    recorded = {}
+    budget = run_dir / "budget.json"
+    if budget.exists():
+        recorded["budget_steps"] = json.loads(budget.read_text()).get("env_steps")
+    spec = run_dir / "run.json"
+    if spec.exists():
+        hz = json.loads(spec.read_text()).get("realtime_hz")
+        recorded["time_compression"] = None if hz is None else hz / 10.0
+    current = protocol(cfg)
+    _refuse_other_protocol(run_dir, recorded, {k: current[k] for k in recorded})
+
+
+def _refuse_other_protocol(path: Path, recorded: dict, current: dict) -> None:
+    changed = [f"{k} {recorded[k]} (now {v})" for k, v in current.items() if recorded.get(k) != v]
+    if changed:
+        raise RuntimeError(
+            f"{path} was made under another protocol ({', '.join(changed)}): give this protocol its own --out"
+        )
+
+
 def portable_path(path: Path) -> str:
     """`path` relative to the working directory when it lies inside it, so committed run.json files name no
     machine's folders and a clone elsewhere resumes the same cells."""
@@ -137,10 +179,13 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     done = run_dir / "cell.json"
     prior, settings = prior_identity(cfg.prior_dir), learning_settings(method)
     if done.exists():
-        return checked_cell(done, prior, settings)
+        cell = checked_cell(done, prior, settings)
+        check_finished_protocol(done, cell, cfg)
+        return cell
     started = run_dir / SETTINGS_FILE
     if started.exists():  # an interrupted cell resumes only under the settings it started with
         check_settings(started, json.loads(started.read_text()), settings)
+        check_started_protocol(run_dir, cfg)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         started.write_text(json.dumps(settings, indent=2))
@@ -241,7 +286,9 @@ def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
             for method in cfg.methods:
                 path = cell_dir(cfg, task, method, seed) / "cell.json"
                 if path.exists():
-                    cells.append(checked_cell(path, prior, learning_settings(method)))
+                    cell = checked_cell(path, prior, learning_settings(method))
+                    check_finished_protocol(path, cell, cfg)
+                    cells.append(cell)
     return cells
 
 

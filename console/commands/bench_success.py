@@ -6,10 +6,20 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+FULL_OUT = Path("results/success")
+QUICK_OUT = Path("runs/success_quick")  # never the committed table: a quick cell is not a Table 1 cell
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("results/success"), help="results folder (resumable)")
-    parser.add_argument("--quick", action="store_true", help="a 15-minute smoke version (2 methods, 1 task, 1 seed)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"results folder, resumable (default {FULL_OUT}, or {QUICK_OUT} with --quick)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help=f"a 15-minute smoke version (2 methods, 1 task, 1 seed) in {QUICK_OUT}"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--tasks", nargs="+", default=None, help="subset of tasks (default: all four)")
     parser.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all four)")
@@ -24,10 +34,10 @@ def run(args: argparse.Namespace) -> int:
     from console.success_report import write_report
 
     if args.quick:
-        cfg = quick_config(args.out)
+        cfg = quick_config(args.out or QUICK_OUT)
     else:
         cfg = SuccessBenchConfig(
-            out_dir=args.out,
+            out_dir=args.out or FULL_OUT,
             seeds=tuple(args.seeds),
             budget_steps=args.budget_steps,
             time_compression=args.time_compression,

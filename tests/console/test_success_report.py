@@ -43,6 +43,10 @@ def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates
         "grounding_chance": {"side": chance, "wrist": chance},
         "learner_updates": updates,
         "loop_hz": hz,
+        # the default protocol: the full budget, 8x sim speed, 50 evaluation episodes
+        "budget": {"env_steps": 27_000, "minutes": None},
+        "time_compression": 8.0,
+        "eval_episodes": 50,
     }
 
 
@@ -237,6 +241,50 @@ def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp
     ):
         run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
     assert not (folder / "cell.json").exists()
+
+
+def test_a_cell_made_under_another_budget_sim_speed_or_evaluation_is_refused(tmp_path):
+    cfg = SuccessBenchConfig(out_dir=tmp_path)
+    folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
+    folder.mkdir(parents=True)
+    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), **prior_identity(cfg.prior_dir)}
+    same["settings"] = learning_settings("graft")
+    for other, message in (
+        ({"budget": {"env_steps": 1_500, "minutes": None}}, r"budget_steps 1500 \(now 27000\)"),
+        ({"time_compression": 4.0}, r"time_compression 4.0 \(now 8.0\)"),
+        ({"eval_episodes": 5}, r"eval_episodes 5 \(now 50\)"),
+    ):
+        (folder / "cell.json").write_text(json.dumps({**same, **other}))
+        with pytest.raises(RuntimeError, match=r"another protocol \(" + message):
+            run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
+        with pytest.raises(RuntimeError, match="another protocol"):
+            finished_cells(SuccessBenchConfig(out_dir=tmp_path, methods=("graft",), tasks=("liquid_transfer",)))
+    (folder / "cell.json").write_text(json.dumps(same))
+    assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
+
+
+def test_an_interrupted_cell_resumes_only_under_the_budget_and_sim_speed_it_started_with(tmp_path):
+    cfg = SuccessBenchConfig(out_dir=tmp_path)
+    folder = cell_dir(cfg, "petri_dish_delid", "rl-cp", 0)
+    folder.mkdir(parents=True)
+    (folder / SETTINGS_FILE).write_text(json.dumps(learning_settings("rl-cp")))
+    (folder / "budget.json").write_text(json.dumps({"env_steps": 1_500, "minutes": None}))  # a quick cell
+    (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0}))
+    with pytest.raises(RuntimeError, match=r"another protocol \(budget_steps 1500 \(now 27000\)\)"):
+        run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
+    (folder / "budget.json").write_text(json.dumps({"env_steps": 27_000, "minutes": None}))
+    (folder / "run.json").write_text(json.dumps({"realtime_hz": 40.0}))
+    with pytest.raises(RuntimeError, match=r"time_compression 4.0 \(now 8.0\)"):
+        run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
+    assert json.loads((folder / "budget.json").read_text())["env_steps"] == 27_000, "the budget was rewritten"
+
+
+def test_the_quick_bench_writes_elsewhere_than_the_committed_table(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["bench", "success", "--quick", "--report-only"]) == 0
+    assert (tmp_path / "runs" / "success_quick" / "table.md").exists()
+    assert not (tmp_path / "results").exists()
+    assert "runs/success_quick" in capsys.readouterr().out
 
 
 def test_changed_settings_names_each_difference():
