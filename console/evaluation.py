@@ -30,6 +30,7 @@ class EvalResult:
     grounding: dict[str, float] = field(default_factory=dict)  # view -> mean attention share inside proposals
     chance: dict[str, float] = field(default_factory=dict)  # view -> mean share of patches inside proposals
     lengths: list[int] = field(default_factory=list)
+    succeeded: list[bool] = field(default_factory=list)  # per episode
 
     @property
     def success_rate(self) -> float:
@@ -50,10 +51,12 @@ def evaluate(
     progress=None,
     execute_steps: int | None = None,
     make_actor: Callable[[int], ChunkActor] | None = None,
+    watch: Callable[[int, object], None] | None = None,
 ) -> EvalResult:
     """Run `episodes` frozen-policy episodes on seeds seed, seed + 1, ...; `execute_steps` actions of each
     chunk run before the policy replans (default: the task's e, as in training). `make_actor(execute_steps)`
-    builds another actor over the same policy (a diagnostic one), default a ChunkActor seeded with `seed`."""
+    builds another actor over the same policy (a diagnostic one), default a ChunkActor seeded with `seed`.
+    `watch(episode, env)`, if given, sees the task before every action, where an intervener would look."""
     cfg = policy.cfg.prefix
     env = sim.make(task, image_size=cfg.image_size, patch_size=cfg.patch_size)
     if execute_steps is None:
@@ -69,6 +72,8 @@ def evaluate(
         actor.reset()
         done = False
         while not done:
+            if watch is not None:
+                watch(episode, env)
             replanning = not actor.queue
             action = actor.act(obs)
             if replanning:
@@ -81,6 +86,7 @@ def evaluate(
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
         result.lengths.append(env.steps)
+        result.succeeded.append(bool(info.get("success")))
         if info.get("success"):
             result.successes += 1
         else:

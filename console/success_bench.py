@@ -19,6 +19,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import sim
 from console.evaluation import evaluate
 from console.run_factory import RunSpec
 from console.training import Budget, open_run, train, trained_policy
@@ -66,7 +67,8 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
     )
 
 
-SETTINGS_FILE = "settings.json"  # a cell's learning settings, written when it starts
+SETTINGS_FILE = "settings.json"  # a cell's learning settings (and its task's version), written when it starts
+TASK_VERSION_KEY = "task_version"
 
 
 def learning_settings(method: str) -> dict:
@@ -117,29 +119,33 @@ def check_settings(path: Path, recorded: object, current: dict) -> None:
         )
 
 
-def protocol(cfg: SuccessBenchConfig) -> dict:
-    """What makes cells comparable beside the prior and the learning settings: budget, sim speed, evaluation."""
+def protocol(cfg: SuccessBenchConfig, task: str) -> dict:
+    """What makes cells comparable beside the prior and the learning settings: budget, sim speed, evaluation
+    size and the task's version (how its episodes are judged, the simulated human's cue included)."""
     return {
         "budget_steps": cfg.budget_steps,
         "time_compression": cfg.time_compression,
         "eval_episodes": cfg.eval_episodes,
+        "task_version": sim.TASKS[task].version,
     }
 
 
 def check_finished_protocol(path: Path, cell: dict, cfg: SuccessBenchConfig) -> None:
-    """A finished cell made under another budget, sim speed or evaluation size is refused, by name."""
+    """A finished cell made under another budget, sim speed, evaluation size or task version is refused."""
     recorded = {
         "budget_steps": (cell.get("budget") or {}).get("env_steps"),
         "time_compression": cell.get("time_compression"),
         "eval_episodes": cell.get("eval_episodes"),
+        "task_version": cell.get("task_version", 1),  # cells from before tasks had versions: version 1
     }
-    _refuse_other_protocol(path, recorded, protocol(cfg))
+    _refuse_other_protocol(path, recorded, protocol(cfg, cell["task"]))
 
 
-def check_started_protocol(run_dir: Path, cfg: SuccessBenchConfig) -> None:
-    """An interrupted cell resumes only under the budget and sim speed it started with (its budget.json and
-    run.json say them), so a cell stopped part-way is never finished under another budget."""
-    recorded = {}
+def check_started_protocol(run_dir: Path, task_version: int, cfg: SuccessBenchConfig, task: str) -> None:
+    """An interrupted cell resumes only under the budget, sim speed and task version it started with (its
+    budget.json, run.json and settings.json say them), so a cell stopped part-way is never finished under
+    others."""
+    recorded = {"task_version": task_version}
     budget = run_dir / "budget.json"
     if budget.exists():
         recorded["budget_steps"] = json.loads(budget.read_text()).get("env_steps")
@@ -147,7 +153,7 @@ def check_started_protocol(run_dir: Path, cfg: SuccessBenchConfig) -> None:
     if spec.exists():
         hz = json.loads(spec.read_text()).get("realtime_hz")
         recorded["time_compression"] = None if hz is None else hz / 10.0
-    current = protocol(cfg)
+    current = protocol(cfg, task)
     _refuse_other_protocol(run_dir, recorded, {k: current[k] for k in recorded})
 
 
@@ -183,12 +189,15 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         check_finished_protocol(done, cell, cfg)
         return cell
     started = run_dir / SETTINGS_FILE
+    version = sim.TASKS[task].version
     if started.exists():  # an interrupted cell resumes only under the settings it started with
-        check_settings(started, json.loads(started.read_text()), settings)
-        check_started_protocol(run_dir, cfg)
+        recorded = json.loads(started.read_text())
+        started_version = recorded.pop(TASK_VERSION_KEY, 1) if isinstance(recorded, dict) else 1
+        check_settings(started, recorded, settings)
+        check_started_protocol(run_dir, started_version, cfg, task)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
-        started.write_text(json.dumps(settings, indent=2))
+        started.write_text(json.dumps({**settings, TASK_VERSION_KEY: version}, indent=2))
     spec = RunSpec(
         task=task,
         method=method,
@@ -225,6 +234,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "grounding_chance": result.chance,
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
+        "task_version": version,
         "machine": machine_summary(),
         **prior,
         "settings": settings,

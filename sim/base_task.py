@@ -64,6 +64,9 @@ class LabTask(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
     name = ""
     instruction = ""
+    # Raised whenever a change alters what an episode can do or how it is judged (success, failure,
+    # recoverable()), so results made under another version are not mixed with this one's.
+    version = 1
     tool = "gripper"
     default_max_steps = 200
     takeover_margin_steps = 60  # see late()

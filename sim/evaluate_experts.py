@@ -5,26 +5,34 @@ from __future__ import annotations
 import argparse
 import collections
 import time
+from collections.abc import Callable
 
 import sim
 
 
-def evaluate(task: str, seeds: int, noise: float = 0.0, first_seed: int = 0) -> dict:
-    """Run the expert state-only on `seeds` episodes; returns successes, mean length and failure modes."""
+def evaluate(
+    task: str, seeds: int, noise: float = 0.0, first_seed: int = 0, watch: Callable[[int, object], None] | None = None
+) -> dict:
+    """Run the expert state-only on `seeds` episodes; returns successes (and per episode), mean length and
+    failure modes. `watch(episode, env)`, if given, sees the task before every action."""
     env = sim.make(task, render=False)
-    successes, lengths, failures = 0, [], collections.Counter()
-    for seed in range(first_seed, first_seed + seeds):
+    successes, lengths, failures, succeeded = 0, [], collections.Counter(), []
+    for episode, seed in enumerate(range(first_seed, first_seed + seeds)):
         obs, _ = env.reset(seed=seed)
         expert = sim.make_expert(env, noise=noise, seed=seed)
         terminated = truncated = False
         while not (terminated or truncated):
+            if watch is not None:
+                watch(episode, env)
             obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        succeeded.append(bool(info["success"]))
         successes += info["success"]
         lengths.append(info["steps"])
         if not info["success"]:
             failures[info["failure_mode"]] += 1
     return {
         "successes": successes,
+        "succeeded": succeeded,
         "episodes": seeds,
         "mean_steps": sum(lengths) / len(lengths),
         "failures": dict(failures),

@@ -18,6 +18,7 @@ BENCHMARKS = (
     ("critic", "console.commands.bench_critic", "fresh critics on a run's replay: what their action gradient says"),
     ("locate", "console.commands.bench_locate", "how precisely the critics' inputs place the task's objects"),
     ("follow", "console.commands.bench_follow", "does the policy's end effector follow the objects' layout"),
+    ("takeovers", "console.commands.bench_takeovers", "would the simulated human take over the policy's own successes"),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
 )
 

@@ -55,13 +55,15 @@ def run_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _policy(args: argparse.Namespace):
+def policy_argument(path: Path, method: str | None):
+    """The policy a command's POLICY argument names: an exported policy folder, or a prior folder built as
+    `method`'s policy (graft when not given)."""
     from graft_core.checkpoint import policy_from_prior, read_config
     from graft_core.deploy import load_policy
 
-    if read_config(args.policy).get("kind") == "prior":
-        return policy_from_prior(args.policy, args.method or "graft").eval()
-    return load_policy(args.policy)
+    if read_config(path).get("kind") == "prior":
+        return policy_from_prior(path, method or "graft").eval()
+    return load_policy(path)
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -69,7 +71,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     from console.evaluation import evaluate
 
-    policy = _policy(args)
+    policy = policy_argument(args.policy, args.method)
     bar = tqdm(total=args.episodes, unit="episode")
 
     def progress(done: int, result) -> None:
@@ -99,7 +101,9 @@ def _print_per_action_dim(rows: dict[str, object]) -> None:
 def run_open_loop(args: argparse.Namespace) -> int:
     from console.open_loop import open_loop_fit
 
-    fit = open_loop_fit(_policy(args), args.task, args.episodes, args.seed, args.randomize_range)
+    fit = open_loop_fit(
+        policy_argument(args.policy, args.method), args.task, args.episodes, args.seed, args.randomize_range
+    )
     mm = 1000 * args.randomize_range
     print(f"{args.task}: {fit.queries} chunks along {fit.episodes} expert episodes (objects within +-{mm:g} mm)")
     _print_per_action_dim({"rms error": fit.rms_error, "expert mean |a|": fit.mean_abs_action})

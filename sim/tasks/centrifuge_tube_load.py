@@ -33,6 +33,7 @@ class CentrifugeTubeLoad(LabTask):
     """
 
     name = "centrifuge_tube_load"
+    version = 2  # 2: in_trouble() spares a tube entering or resting over the slot; the jam count is a run
     instruction = "Pick up the centrifuge tube and load it into the marked slot of the rotor."
     tool = "gripper"
     default_max_steps = 220
@@ -125,7 +126,7 @@ class CentrifugeTubeLoad(LabTask):
 
     def on_reset(self) -> None:
         self.was_carried = False  # the tube has been lifted clear of the source rack
-        self.jam_steps = 0
+        self.jam_steps = 0  # consecutive steps the grasped tube has pressed on the rotor off the slot
 
     # ----- geometry ----------------------------------------------------------------------------------------
     def slot_center(self) -> np.ndarray:
@@ -150,6 +151,10 @@ class CentrifugeTubeLoad(LabTask):
     def slot_error_xy(self) -> float:
         return float(np.linalg.norm(self.data.xpos[self.tube_body, :2] - self.slot_center()[:2]))
 
+    def over_slot(self) -> bool:
+        """The tube's axis is close enough to the slot's centre that the tube overlaps the slot's opening."""
+        return self.slot_error_xy() < SLOT_HALF + TUBE_RADIUS
+
     def in_slot_region(self) -> bool:
         return self.slot_error_xy() < SLOT_HALF + 0.002 and self.tube_bottom()[2] < ROTOR_HEIGHT - 0.005
 
@@ -160,8 +165,8 @@ class CentrifugeTubeLoad(LabTask):
             self.was_carried = True
         if self.touching(self.pad_geoms, np.concatenate([self.rotor_geoms, self.rack_geoms, self.table_geoms])):
             self.record_event("low-height contact")
-        if grasped and self.touching(self.tube_geoms, self.rotor_geoms) and not self.in_slot_region():
-            self.jam_steps += 1
+        jammed = grasped and self.touching(self.tube_geoms, self.rotor_geoms) and not self.in_slot_region()
+        self.jam_steps = self.jam_steps + 1 if jammed else 0
         if self.tube_tilt() > FALLEN_TILT and not grasped:
             near_rotor = np.linalg.norm(self.data.xpos[self.tube_body, :2] - self.slot_center()[:2]) < 0.04
             if not self.was_carried:
@@ -193,9 +198,16 @@ class CentrifugeTubeLoad(LabTask):
         return "timeout"
 
     def in_trouble(self) -> bool:
-        resting_on_rotor = not self.grasped() and self.was_carried and self.tube_bottom()[2] > ROTOR_HEIGHT - 0.003
-        tilted = self.tube_tilt() > 0.3
-        return resting_on_rotor or tilted or self.jam_steps > 5
+        """A released tube resting on the rotor off the slot, a tube tilted other than while it enters the
+        slot, or the grasped tube pressed on the rotor off the slot for more than 5 steps in a row. A tube
+        released over the slot's opening can still slide in, and tilts as it does: on the evaluation seeds
+        the shipped prior succeeds 3 times in 50, each time after 27-67 such steps (3 of the 6 episodes that
+        released it there succeeded), and the tube it leaves off the slot never went in (0 of 5)."""
+        bottom = self.tube_bottom()[2]
+        resting_on_rotor = not self.grasped() and self.was_carried and bottom > ROTOR_HEIGHT - 0.003
+        entering = self.over_slot() and bottom < ROTOR_HEIGHT
+        tilted = self.tube_tilt() > 0.3 and not entering
+        return (resting_on_rotor and not self.over_slot()) or tilted or self.jam_steps > 5
 
     def shaped_terms(self) -> dict[str, float]:
         tcp = self.arm_state().tcp_pos_world

@@ -279,6 +279,28 @@ def test_an_interrupted_cell_resumes_only_under_the_budget_and_sim_speed_it_star
     assert json.loads((folder / "budget.json").read_text())["env_steps"] == 27_000, "the budget was rewritten"
 
 
+def test_a_cell_from_an_earlier_version_of_its_task_is_refused(tmp_path):
+    import sim
+
+    assert sim.TASKS["centrifuge_tube_load"].version == 2  # its simulated human's cue changed
+    cfg = SuccessBenchConfig(out_dir=tmp_path)
+    folder = cell_dir(cfg, "centrifuge_tube_load", "graft", 0)
+    folder.mkdir(parents=True)
+    cell = {**_cell("graft", "centrifuge_tube_load", 0, 1, 0.1), **prior_identity(cfg.prior_dir)}
+    cell["settings"] = learning_settings("graft")
+    (folder / "cell.json").write_text(json.dumps(cell))  # made before tasks had versions: version 1
+    with pytest.raises(RuntimeError, match=r"task_version 1 \(now 2\)"):
+        run_cell(cfg, "centrifuge_tube_load", "graft", 0, progress=False)
+    (folder / "cell.json").write_text(json.dumps({**cell, "task_version": 2}))
+    assert run_cell(cfg, "centrifuge_tube_load", "graft", 0, progress=False)["task_version"] == 2
+    # An interrupted cell that started under version 1 does not finish under version 2.
+    started = cell_dir(cfg, "centrifuge_tube_load", "rl-cp", 0)
+    started.mkdir(parents=True)
+    (started / SETTINGS_FILE).write_text(json.dumps(learning_settings("rl-cp")))
+    with pytest.raises(RuntimeError, match=r"task_version 1 \(now 2\)"):
+        run_cell(cfg, "centrifuge_tube_load", "rl-cp", 0, progress=False)
+
+
 def test_the_quick_bench_writes_elsewhere_than_the_committed_table(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["bench", "success", "--quick", "--report-only"]) == 0

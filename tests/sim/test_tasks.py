@@ -243,6 +243,44 @@ def test_recoverable_is_a_judgement(name: str) -> None:
         assert info["recoverable"] is False
 
 
+def _place_released_tube(env, offset_xy: float, bottom: float, tilt: float = 0.0) -> None:
+    """The tube standing `offset_xy` m from the marked slot's axis with its bottom at height `bottom`, after
+    the policy carried it there and let go."""
+    from sim.tasks.centrifuge_tube_load import TUBE_HALF_LENGTH
+
+    adr = env.model.jnt_qposadr[env.model.body("tube").jntadr[0]]
+    centre = env.slot_center()[:2] + [offset_xy, 0.0]
+    env.data.qpos[adr : adr + 3] = [*centre, bottom + TUBE_HALF_LENGTH * np.cos(tilt)]
+    env.data.qpos[adr + 3 : adr + 7] = quat_from_axis_angle(np.array([tilt, 0.0, 0.0]))
+    mujoco.mj_forward(env.model, env.data)
+    env.was_carried = True
+    assert not env.grasped()
+
+
+def test_centrifuge_trouble_spares_a_tube_entering_the_slot():
+    from sim.tasks.centrifuge_tube_load import ROTOR_HEIGHT
+
+    env = sim.make("centrifuge_tube_load", render=False)
+    env.reset(seed=0)
+    _place_released_tube(env, 0.010, ROTOR_HEIGHT + 0.0005)  # resting on the slot's edge, overlapping it
+    assert not env.in_trouble(), "a tube over the slot's opening can still slide in"
+    _place_released_tube(env, 0.030, ROTOR_HEIGHT + 0.0005)  # resting on the rotor, clear of the slot
+    assert env.in_trouble()
+    _place_released_tube(env, 0.004, ROTOR_HEIGHT - 0.002, tilt=0.35)  # tilting as it goes in
+    assert not env.in_trouble()
+    _place_released_tube(env, 0.030, ROTOR_HEIGHT + 0.0005, tilt=0.35)  # tilted on the rotor
+    assert env.in_trouble()
+
+
+def test_centrifuge_jam_counts_consecutive_steps():
+    env = sim.make("centrifuge_tube_load", render=False)
+    env.reset(seed=0)
+    env.jam_steps = 6  # six steps in a row pressing the grasped tube on the rotor off the slot
+    assert env.in_trouble()
+    env.step(np.zeros(7, np.float32))  # a step without pressing: the run is over
+    assert env.jam_steps == 0 and not env.in_trouble()
+
+
 @pytest.mark.parametrize("name", TASK_NAMES)
 def test_late_leaves_the_expert_its_margin(name: str) -> None:
     env = sim.make(name, render=False)
