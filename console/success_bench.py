@@ -6,8 +6,9 @@ policy. Budget: the paper gives each method 45 minutes of robot time at 10 Hz (2
 learner running as fast as it can beside the robot. Here the sim steps `time_compression` times faster
 than real time (the control loop is held to at most 10 Hz x compression; 8x = 80 Hz is about what the
 loop sustains on two cores) while the learner runs free on its own thread, so a slower learner (RL-FM)
-gets fewer updates in the same robot time, as on the real robot; the learner's compute per robot-second
-is about 1 / compression of the paper's. Each cell records the loop rate it actually reached and its
+gets fewer updates in the same robot time, as on the real robot; per robot-second the learner gets
+1 / compression of the wall time it would get at real time (and a CPU learner is itself slower than the
+paper's GPU one; the README maps the budget to the paper's). Each cell records the loop rate it actually reached and its
 learner updates, so the mapping can be checked cell by cell. A finished cell writes `cell.json`
 and is never run again; an interrupted cell resumes from its run folder.
 """
