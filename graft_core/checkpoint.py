@@ -103,8 +103,10 @@ def save_checkpoint(
     kind: str,
     meta: dict | None = None,
     dtype: torch.dtype | None = None,
+    drop_model_sections: tuple[str, ...] = (),
 ) -> Path:
-    """Write `state` (cast to `dtype` when given) and the config; returns the folder.
+    """Write `state` (cast to `dtype` when given) and the config, less its `drop_model_sections`; returns the
+    folder.
 
     Both files are written under temporary names and renamed, so a crash never leaves a
     half-written checkpoint under the final names.
@@ -118,7 +120,7 @@ def save_checkpoint(
         "version": FORMAT_VERSION,
         "kind": kind,
         "weights_dtype": dtype_name,
-        "model": model_config_to_dict(model_cfg),
+        "model": {k: v for k, v in model_config_to_dict(model_cfg).items() if k not in drop_model_sections},
         "meta": meta or {},
     }
     weights_tmp = directory / (WEIGHTS_FILE + ".tmp")

@@ -19,9 +19,15 @@ from graft_core.model.policy import GraftPolicy
 POLICY_KIND = "policy"
 
 
+TRAINING_ONLY_SECTIONS = ("critic",)  # model config sections the deployed policy has no use for
+
+
 def export_policy(policy: GraftPolicy, out_dir: str | Path, meta: dict | None = None) -> Path:
-    """Write the policy's full weights (prefix included) and config to `out_dir`."""
-    return save_checkpoint(out_dir, policy.state_dict(), policy.cfg, POLICY_KIND, meta)
+    """Write the policy's full weights (prefix included) and config to `out_dir`; the config leaves out the
+    critics' section (a loaded policy gets the defaults, which it never reads)."""
+    return save_checkpoint(
+        out_dir, policy.state_dict(), policy.cfg, POLICY_KIND, meta, drop_model_sections=TRAINING_ONLY_SECTIONS
+    )
 
 
 def load_policy(directory: str | Path) -> GraftPolicy:

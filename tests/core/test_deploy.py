@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -21,6 +23,8 @@ def test_export_round_trip_keeps_every_weight(tmp_path):
     names = set(loaded.state_dict())
     assert any(n.startswith("anchors.") for n in names) and any(n.startswith("prefix.") for n in names)
     assert not any("critic" in n for n in names)
+    config = json.loads((tmp_path / "policy" / "config.json").read_text())
+    assert "critic" not in config["model"], "the critics' settings are training machinery"
 
 
 def test_a_prior_is_not_a_deployable_policy(tmp_path):

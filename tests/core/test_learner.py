@@ -38,7 +38,15 @@ def _learner(cfg, seed=0):
 def test_not_ready_until_min_online_windows():
     cfg = tiny_run_config("graft")
     cfg = dataclasses.replace(cfg, replay=dataclasses.replace(cfg.replay, min_online_windows=100))
-    assert not _learner(cfg).ready()
+    learner = _learner(cfg)
+    rng = np.random.default_rng(1)
+    while learner.buffers.num_online < 99:  # one window per executed step
+        left = 99 - learner.buffers.num_online
+        episode = synthetic_episode(f"x{learner.buffers.num_online}", min(12, left), cfg.model.prefix, rng)
+        learner.buffers.add_online_episode(episode)
+    assert learner.buffers.num_online == 99 and not learner.ready()
+    learner.buffers.add_online_episode(synthetic_episode("last", 1, cfg.model.prefix, rng))
+    assert learner.buffers.num_online == 100 and learner.ready()
 
 
 @pytest.mark.parametrize("method", ["rl-fm", "rl-cp", "graft"])

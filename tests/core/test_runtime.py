@@ -22,7 +22,7 @@ from tests.core.toy_env import ToyReachEnv
 from tests.tiny_config import tiny_run_config
 
 
-def _runtime(tmp_path, with_human=True, ratio=1.0):
+def _runtime(tmp_path, with_human=True, ratio=1.0, handback_after=1):
     cfg = tiny_run_config("graft")
     torch.manual_seed(0)
     learner_policy = GraftPolicy(cfg.model)
@@ -37,7 +37,9 @@ def _runtime(tmp_path, with_human=True, ratio=1.0):
     learner = Learner(learner_policy, buffers, cfg)
     env = ToyReachEnv(image_size=cfg.model.prefix.image_size)
     human = (
-        SimulatedHuman(env.recoverable, env.expert_action, handback_after=1, takeover_after=1) if with_human else None
+        SimulatedHuman(env.recoverable, env.expert_action, handback_after=handback_after, takeover_after=1)
+        if with_human
+        else None
     )
     actor = ChunkActor(actor_policy, execute_steps=5)
     runtime = AdaptationRuntime(
@@ -99,9 +101,9 @@ def test_pacing_counts_from_a_resumed_learners_iteration(tmp_path):
 
 
 def test_intervened_episodes_never_count_as_autonomous_success(tmp_path):
-    runtime = _runtime(tmp_path, ratio=None)
+    runtime = _runtime(tmp_path, ratio=None, handback_after=100)  # once in, the expert drives to the goal
     rows = runtime.run(max_env_steps=30)
-    assert rows
+    assert any(row["success"] for row in rows), "no intervened episode succeeded, so the check below is empty"
     for row in rows:
         assert row["intervened"]
         assert not row["autonomous_success"]

@@ -66,16 +66,25 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
             str(prior),
         ]
     )
+    checkpoint = run_dir / "checkpoints" / "learner.pt"
+
+    def learner_has_checkpointed() -> bool:  # the checkpoint is replaced atomically, so a read sees a whole one
+        return checkpoint.exists() and torch.load(checkpoint, weights_only=False)["iteration"] > 0
+
     deadline = time.monotonic() + 240
     while not (run_dir / "episodes").exists() or len(list_episode_logs(run_dir / "episodes")) < 2:
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() < deadline, "no episode finished in time"
         time.sleep(0.2)
+    while not learner_has_checkpointed():  # so the resume has learning to go on from
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "the learner wrote no checkpoint after an update in time"
+        time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in list_episode_logs(run_dir / "episodes")}
-    checkpoint = run_dir / "checkpoints" / "learner.pt"
-    iteration_at_kill = torch.load(checkpoint, weights_only=False)["iteration"] if checkpoint.exists() else 0
+    iteration_at_kill = torch.load(checkpoint, weights_only=False)["iteration"]
+    assert iteration_at_kill > 0
 
     resumed = _train(["--resume", str(run_dir)])
     output, _ = resumed.communicate(timeout=600)
@@ -95,9 +104,12 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
     assert [r["episode"] for r in rows] == list(range(len(records)))
     assert rows[-1]["env_steps"] == sum(r.length for r in records) >= budget
     assert json.loads((run_dir / "run.json").read_text())["task"] == TASK
-    # The resumed learner went on from the checkpoint it found, not from the prior.
+    # The resumed learner went on from the checkpoint it found, not from the prior: its first episode ran on
+    # the checkpoint's weights (a learner started over would have left the actor on the prior, version 0).
+    first_resumed = rows[len(before)]
+    assert first_resumed["policy_version"] >= iteration_at_kill > 0
+    assert first_resumed["learner"]["iteration"] >= iteration_at_kill
     assert torch.load(checkpoint, weights_only=False)["iteration"] >= iteration_at_kill
-    assert rows[-1]["learner"]["iteration"] >= iteration_at_kill
 
     # A finished run resumed with a larger budget goes on to it, numbering on from its last episode.
     extended_budget = rows[-1]["env_steps"] + 100
@@ -131,3 +143,39 @@ def test_critic_probe_runs_on_a_recorded_run(tiny_prior_and_demos, tmp_path):
     assert figures["overrides"]["replay"]["takeover_ends_attempt"] is True
     with pytest.raises(SystemExit, match="run.json not found"):
         main(["bench", "critic", str(tmp_path)])
+
+
+def test_a_trained_run_exports_without_its_training_machinery_and_the_export_evaluates(tiny_prior_and_demos, tmp_path):
+    from safetensors import safe_open
+
+    from console.cli import main
+    from console.training import trained_policy
+    from graft_core.checkpoint import policy_from_prior
+    from graft_core.deploy import load_policy
+
+    prior, demos = tiny_prior_and_demos
+    run_dir = tmp_path / "run"
+    args = ["--task", TASK, "--method", "graft", "--budget-steps", "300", "--run-dir", str(run_dir)]
+    proc = _train([*args, "--demos", str(demos), "--num-demos", "2", "--prior", str(prior), "--no-human"])
+    output, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, output
+    learner_state = torch.load(run_dir / "checkpoints" / "learner.pt", weights_only=False)
+    assert learner_state["critic"] and learner_state["iteration"] > 0, "the run has critics to leave behind"
+
+    out = tmp_path / "export"
+    assert main(["export", str(run_dir), "--out", str(out)]) == 0
+    with safe_open(str(out / "model.safetensors"), "pt") as weights:
+        names = list(weights.keys())
+    assert names and not [n for n in names if "critic" in n or "mask" in n or "proposal" in n]
+    config = json.loads((out / "config.json").read_text())
+    assert config["kind"] == "policy" and "critic" not in config["model"]
+    trained, _, iteration = trained_policy(run_dir)
+    assert config["meta"]["learner_iteration"] == iteration
+    deployed = load_policy(out)
+    for name, value in trained.state_dict().items():
+        assert torch.equal(deployed.state_dict()[name], value), name
+    start = policy_from_prior(prior, "graft").state_dict()
+    assert any(not torch.equal(start[n], v) for n, v in deployed.state_dict().items()), "the prior was exported"
+    result = tmp_path / "eval.json"
+    assert main(["eval", str(out), "--task", TASK, "--episodes", "1", "--out", str(result)]) == 0
+    assert json.loads(result.read_text())["episodes"] == 1
