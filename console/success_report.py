@@ -39,7 +39,7 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     header = "| Method | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | Overall | Paper (final 10, overall) |"
     lines = [
         f"Success (%) over seeds {list(cfg.seeds)}: final 10 training episodes / frozen evaluation "
-        f"({cfg.eval_episodes} episodes); mean ± 95% interval over seeds.",
+        f"({cfg.eval_episodes} episodes); mean ± 95% interval over seeds; the paper's final 10 in brackets.",
         "",
         header,
         "|" + "---|" * (len(tasks) + 3),
@@ -50,7 +50,8 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
             got = [by[(method, task, s)] for s in cfg.seeds if (method, task, s) in by]
             final = [_final10_rate(c) for c in got]
             evals = [c["eval_success_rate"] for c in got]
-            row.append(f"{_fmt(final)} / {_fmt(evals)}" if got else "n/a")
+            paper_task = f"[{10 * PAPER_FINAL10[method][task]}]"
+            row.append(f"{_fmt(final)} / {_fmt(evals)} {paper_task}" if got else f"n/a {paper_task}")
         # Overall, per seed that has every task, then mean and interval over those seeds.
         complete = [s for s in cfg.seeds if all((method, t, s) in by for t in tasks)]
         per_seed_final = [statistics.fmean(_final10_rate(by[(method, t, s)]) for t in tasks) for s in complete]

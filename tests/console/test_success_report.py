@@ -73,7 +73,7 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
     assert "30 ± " in rl_cp and "20 ± " in rl_cp  # final-10 mean 30 %, eval mean 20 %
     assert "9/10 (90.0%)" in rl_cp  # the paper's liquid-transfer figure for RL-CP
     graft = next(line for line in table.splitlines() if line.startswith("| graft"))
-    assert "| 90 / 80 |" in graft  # one seed: no interval
+    assert "| 90 / 80 [80] |" in graft  # one seed: no interval; the paper's 8/10 on liquid transfer beside it
     grounding = grounding_table(cfg, cells)
     assert "side 50.0 (10.0)" in grounding and "5.00" in grounding  # 50 % inside vs 10 % chance
     compute = compute_table(cfg, cells)
