@@ -151,8 +151,13 @@ def measure(args: argparse.Namespace) -> dict:
         server.should_exit = True
         time.sleep(1.0)
     views = frames[0][1] if frames else 0
+    from console.success_bench import machine_summary
+    from graft_core.checkpoint import prior_identity
+
     return {
         "prior": prior_note,
+        **prior_identity(Path(prior_dir)),  # the prior's fingerprints, so the figures name which one ran
+        "machine": machine_summary(),
         "task": args.task,
         "method": args.method,
         "image_size": image_size,
