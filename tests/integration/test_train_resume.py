@@ -179,3 +179,23 @@ def test_a_trained_run_exports_without_its_training_machinery_and_the_export_eva
     result = tmp_path / "eval.json"
     assert main(["eval", str(out), "--task", TASK, "--episodes", "1", "--out", str(result)]) == 0
     assert json.loads(result.read_text())["episodes"] == 1
+
+
+def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_demos, tmp_path):
+    import sim
+    from console.success_bench import SETTINGS_FILE, SuccessBenchConfig, run_cell
+
+    prior, _ = tiny_prior_and_demos
+    cfg = SuccessBenchConfig(out_dir=tmp_path, prior_dir=prior, budget_steps=200, eval_episodes=1)
+    cell = run_cell(cfg, "centrifuge_tube_load", "rl-cp", 0, progress=False)
+    assert cell["env_steps"] >= 200 and cell["eval_episodes"] == 1 and cell["episodes"] >= 1
+    assert cell["budget"]["env_steps"] == 200 and cell["time_compression"] == 8.0
+    assert cell["task_version"] == sim.TASKS["centrifuge_tube_load"].version
+    folder = tmp_path / "runs" / "centrifuge_tube_load" / "rl-cp" / "s0"
+    assert json.loads((folder / SETTINGS_FILE).read_text())["task_version"] == cell["task_version"]
+    assert len(list((tmp_path / "demos" / "centrifuge_tube_load").glob("*.mcap"))) == 10
+    # Finished: asked again it is read back, not run again; under another budget it is refused.
+    assert run_cell(cfg, "centrifuge_tube_load", "rl-cp", 0, progress=False) == cell
+    longer = SuccessBenchConfig(out_dir=tmp_path, prior_dir=prior, budget_steps=400, eval_episodes=1)
+    with pytest.raises(RuntimeError, match="another protocol"):
+        run_cell(longer, "centrifuge_tube_load", "rl-cp", 0, progress=False)
