@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,8 +159,15 @@ def check_started_protocol(run_dir: Path, task_version: int, cfg: SuccessBenchCo
     _refuse_other_protocol(run_dir, recorded, {k: current[k] for k in recorded})
 
 
+def _same(a: object, b: object) -> bool:
+    """Equal, with floats compared to rounding (a sim speed comes back from run.json as realtime_hz / 10)."""
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return math.isclose(a, b, rel_tol=1e-9)
+    return a == b
+
+
 def _refuse_other_protocol(path: Path, recorded: dict, current: dict) -> None:
-    changed = [f"{k} {recorded[k]} (now {v})" for k, v in current.items() if recorded.get(k) != v]
+    changed = [f"{k} {recorded.get(k)} (now {v})" for k, v in current.items() if not _same(recorded.get(k), v)]
     if changed:
         raise RuntimeError(
             f"{path} was made under another protocol ({', '.join(changed)}): give this protocol its own --out"

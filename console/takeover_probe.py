@@ -2,8 +2,9 @@
 
 The simulated human of headless training steps in once the task's `recoverable()` has said False for
 `takeover_after` consecutive steps. This probe lets the policy run alone (nobody steps in) and records,
-before every action, why `recoverable()` would say False: an irreversible failure ("terminal"), too
-little time left ("late") or the task's own sign of trouble ("in_trouble"). From the traces it counts,
+before every action, why `recoverable()` would say False (the task's `trouble_reason()`): an
+irreversible failure ("terminal"), too little time left ("late") or the task's own sign of trouble
+("in_trouble"). From the traces it counts,
 for several values of `takeover_after`, how many episodes the human would have taken over, successes
 among them: a success taken over is one that training can never count as autonomous.
 """
@@ -14,17 +15,6 @@ from dataclasses import dataclass, field
 
 from console.evaluation import evaluate
 from graft_core.model.policy import GraftPolicy
-
-
-def trouble(env) -> str | None:
-    """Why the task's recoverable() is False now (the first reason in its own order), or None."""
-    if env.terminal_failure is not None:
-        return "terminal"
-    if env.late():
-        return "late"
-    if env.in_trouble():
-        return "in_trouble"
-    return None
 
 
 def takeover_step(trace: list[str | None], takeover_after: int) -> tuple[int, str] | None:
@@ -79,7 +69,7 @@ def _recorder() -> tuple[list[list[str | None]], object]:
     def watch(episode: int, env) -> None:
         if episode == len(traces):
             traces.append([])
-        traces[episode].append(trouble(env))
+        traces[episode].append(env.trouble_reason())
 
     return traces, watch
 

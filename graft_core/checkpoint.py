@@ -111,6 +111,10 @@ def save_checkpoint(
     Both files are written under temporary names and renamed, so a crash never leaves a
     half-written checkpoint under the final names.
     """
+    model_dict = model_config_to_dict(model_cfg)
+    unknown = [name for name in drop_model_sections if name not in model_dict]
+    if unknown:
+        raise ValueError(f"no model config sections {unknown} to leave out; the sections are {sorted(model_dict)}")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: (v.detach().to(dtype) if dtype is not None else v.detach()).contiguous() for k, v in state.items()}
@@ -120,7 +124,7 @@ def save_checkpoint(
         "version": FORMAT_VERSION,
         "kind": kind,
         "weights_dtype": dtype_name,
-        "model": {k: v for k, v in model_config_to_dict(model_cfg).items() if k not in drop_model_sections},
+        "model": {k: v for k, v in model_dict.items() if k not in drop_model_sections},
         "meta": meta or {},
     }
     weights_tmp = directory / (WEIGHTS_FILE + ".tmp")

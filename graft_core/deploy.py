@@ -24,7 +24,8 @@ TRAINING_ONLY_SECTIONS = ("critic",)  # model config sections the deployed polic
 
 def export_policy(policy: GraftPolicy, out_dir: str | Path, meta: dict | None = None) -> Path:
     """Write the policy's full weights (prefix included) and config to `out_dir`; the config leaves out the
-    critics' section (a loaded policy gets the defaults, which it never reads)."""
+    critics' section. A loaded policy's `cfg.critic` is then the default, which no policy reads: a learner
+    is built from a run's prior and settings, never from a deployed folder."""
     return save_checkpoint(
         out_dir, policy.state_dict(), policy.cfg, POLICY_KIND, meta, drop_model_sections=TRAINING_ONLY_SECTIONS
     )

@@ -139,7 +139,18 @@ class LabTask(gym.Env):
 
         That is an irreversible failure, `late()`, or the task's own sign of trouble (`in_trouble()`).
         """
-        return self.terminal_failure is None and not self.late() and not self.in_trouble()
+        return self.trouble_reason() is None
+
+    def trouble_reason(self) -> str | None:
+        """Why recovery is unlikely now, the first reason in recoverable()'s order ("terminal", "late",
+        "in_trouble"), or None when it is recoverable."""
+        if self.terminal_failure is not None:
+            return "terminal"
+        if self.late():
+            return "late"
+        if self.in_trouble():
+            return "in_trouble"
+        return None
 
     def in_trouble(self) -> bool:
         """The task's own sign that the policy will not recover alone (a tilted tube, a cocked lid, ...)."""

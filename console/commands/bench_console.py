@@ -155,8 +155,8 @@ def measure(args: argparse.Namespace) -> dict:
     from graft_core.checkpoint import prior_identity
 
     return {
-        "prior": prior_note,
-        **prior_identity(Path(prior_dir)),  # the prior's fingerprints, so the figures name which one ran
+        "prior_note": prior_note,
+        **prior_identity(Path(prior_dir)),  # "prior", "prior_config": fingerprints naming which one ran
         "machine": machine_summary(),
         "task": args.task,
         "method": args.method,
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         ("camera + overlay stream (frames/s per view)", stream["frames_per_s_per_view"], f">= {TARGET_FPS:g}"),
     ]
     print(
-        f"graft bench console: {figures['task']}, {figures['method']}, {figures['prior']}, "
+        f"graft bench console: {figures['task']}, {figures['method']}, {figures['prior_note']}, "
         f"{figures['seconds']:.0f} s with the learner running"
     )
     width = max(len(r[0]) for r in rows)

@@ -16,7 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--expert-noise",
         type=float,
         default=None,
-        help="watch the scripted expert with this action noise instead of a policy (0.3: the demonstrations')",
+        help="watch the scripted expert with this action noise instead of a policy (the ten adaptation "
+        "demonstrations use 0.1, the pretraining ones 0.3)",
     )
     parser.add_argument("--task", required=True)
     parser.add_argument("--episodes", type=int, default=50)
@@ -57,6 +58,20 @@ def run(args: argparse.Namespace) -> int:
     runs = rows[0]["longest_trouble_in_successes"]
     troubled = [r for r in runs if r > 0]
     print(f"successes with any troubled step: {len(troubled)} of {len(runs)}; their longest runs (steps): {troubled}")
-    who = f"scripted expert, noise {args.expert_noise:g}" if args.policy is None else str(args.policy)
-    write_figures(args.out, {"task": args.task, "policy": who, "rows": rows})
+    write_figures(args.out, {**_what_was_watched(args), "rows": rows})
+    return 0
+
+
+def _what_was_watched(args: argparse.Namespace) -> dict:
+    """The figures' header: the task and its version, the seeds, and the policy (by fingerprint) or expert."""
+    import sim
+    from graft_core.checkpoint import prior_identity, read_config
+
+    head = {"task": args.task, "task_version": sim.TASKS[args.task].version, "first_seed": args.seed}
+    if args.policy is None:
+        return {**head, "watched": f"scripted expert, noise {args.expert_noise:g}"}
+    config = read_config(args.policy)
+    kind = config.get("kind")
+    method = (args.method or "graft") if kind == "prior" else config.get("meta", {}).get("method")
+    return {**head, "watched": str(args.policy), "kind": kind, "method": method, **prior_identity(args.policy)}
     return 0

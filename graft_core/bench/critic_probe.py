@@ -18,6 +18,8 @@ fixed probe set of online and demonstration windows:
   actor objective lambda_bc ||a - pi||^2 - lambda_q Q(pi) is stationary where
   pi - a = lambda_q / (2 lambda_bc) g, so the chunk it settles on lies `q_pull` from the demonstrated
   one: a pull above the policy's own distance moves it further from the demonstrations than it is.
+  (With `learner.bc_source` "demo", L_BC averages over fewer rows than L_Q, so the actor's real ratio of
+  the two pulls differs from lambda_q / (2 lambda_bc); the figure keeps the paper's weighting.)
 
 Dimension legend: B probe rows, H horizon, A action dim.
 """
@@ -51,6 +53,7 @@ def probe_set(learner: Learner, per_buffer: int, seed: int = 0, with_recorded: b
     rng = np.random.default_rng(seed)
     online = learner.buffers.online.sample(per_buffer, rng)
     demo = learner.buffers.demo.sample(per_buffer, rng)
+    with_recorded = with_recorded and learner.buffers.demo.recorded_count > 0  # a run may have no demos
     recorded = learner.buffers.demo.sample(per_buffer, rng, recorded_only=True) if with_recorded else []
     groups = [0] * len(online) + [1] * len(demo) + [2] * len(recorded)
     batch = make_batch(learner.buffers, online + demo + recorded, [g > 0 for g in groups])
@@ -96,8 +99,9 @@ def measure(learner: Learner, probe: ProbeSet, seed: int = 0) -> dict[str, float
         "q_data": float(q_data[online].mean()),
         "q_hover": float(q_hover[online].mean()),
         "grad_norm": float(g_online.norm(dim=1).mean()),
-        "q_pull": float(lambda_ratio * flat[recorded].norm(dim=1).mean()),
-        "bc_distance": float(to_data[recorded].norm(dim=1).mean()),
+        # NaN when the replay holds no recorded demonstration to measure on
+        "q_pull": float(lambda_ratio * flat[recorded].norm(dim=1).mean()) if recorded.any() else float("nan"),
+        "bc_distance": float(to_data[recorded].norm(dim=1).mean()) if recorded.any() else float("nan"),
     }
 
 

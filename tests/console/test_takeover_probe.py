@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from console.cli import main
-from console.takeover_probe import TakeoverWatch, longest_run, takeover_step, trouble, watch_expert_takeovers
+from console.takeover_probe import TakeoverWatch, longest_run, takeover_step, watch_expert_takeovers
 
 
 def test_a_takeover_comes_at_the_end_of_the_first_long_enough_troubled_run():
@@ -27,24 +27,6 @@ def test_summary_counts_successes_that_would_be_taken_over():
     assert (one["taken_over"], one["successes_taken_over"], one["reasons_in_successes"]) == (2, 1, {"in_trouble": 1})
     assert (three["taken_over"], three["successes_taken_over"]) == (1, 0)
     assert one["longest_trouble_in_successes"] == [2, 0]
-
-
-class _Task:
-    def __init__(self, terminal=None, late=False, in_trouble=False):
-        self.terminal_failure, self._late, self._trouble = terminal, late, in_trouble
-
-    def late(self):
-        return self._late
-
-    def in_trouble(self):
-        return self._trouble
-
-
-def test_trouble_names_the_first_reason_in_recoverables_order():
-    assert trouble(_Task()) is None
-    assert trouble(_Task(in_trouble=True)) == "in_trouble"
-    assert trouble(_Task(late=True, in_trouble=True)) == "late"
-    assert trouble(_Task(terminal="collision", late=True)) == "terminal"
 
 
 def test_the_scripted_expert_is_never_taken_over_on_the_centrifuge():

@@ -13,12 +13,17 @@ from console.viewer.origin_guard import REFUSED_CLOSE_CODE, guard_origin
 
 
 @pytest.fixture
-def port():
+def guarded():
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     server.scene.add_frame("/marker")  # something for the scene to send a connected page
     guard_origin(server)
-    yield server.get_port()
+    yield server
     server.stop()
+
+
+@pytest.fixture
+def port(guarded):
+    return guarded.get_port()
 
 
 def _messages_until_closed(port: int, host: str = "127.0.0.1", **headers) -> tuple[int, int]:
@@ -59,3 +64,22 @@ def test_the_own_page_connects_and_gets_the_scene(port):
 )
 def test_a_page_from_another_site_is_closed_before_any_message(port, headers):
     assert _messages_until_closed(port, **headers) == (0, REFUSED_CLOSE_CODE)
+
+
+def test_a_refused_page_leaves_no_client_behind_even_if_it_sends_at_once(guarded):
+    port = guarded.get_port()
+    sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    with connect(
+        f"ws://127.0.0.1:{port}", sock=sock, subprotocols=[f"viser-v{viser.__version__}"], origin="http://evil.example"
+    ) as ws:
+        try:
+            ws.send(b"\x00" * 16)  # sent before the close arrives: never read
+        except ConnectionClosed:
+            pass
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=10)
+    assert closed.value.rcvd.code == REFUSED_CLOSE_CODE
+    infra = guarded._websock_server
+    assert not infra._live_connections and not infra._client_state_from_id
+    assert guarded.get_clients() == {}, "no client handle was made for it"

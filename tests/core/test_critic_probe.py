@@ -80,6 +80,19 @@ def test_probe_trains_only_the_critics_and_measures_on_schedule():
     assert learner.iteration == 0  # critic iterations are not learner iterations: nothing is published
 
 
+def test_without_recorded_demonstrations_the_pull_figures_are_nan():
+    cfg = tiny_run_config("rl-cp")
+    rng = np.random.default_rng(0)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    for i in range(2):  # a person's corrections fill the demo buffer; nothing was recorded beforehand
+        buffers.add_online_episode(synthetic_episode(f"o{i}", 12, cfg.model.prefix, rng, intervention_steps=(2, 8)))
+    assert buffers.num_demo > 0 and buffers.demo.recorded_count == 0
+    learner = Learner(GraftPolicy(cfg.model), buffers, cfg)
+    figures = measure(learner, probe_set(learner, per_buffer=8))
+    assert np.isnan(figures["q_pull"]) and np.isnan(figures["bc_distance"])
+    assert np.isfinite(figures["coherence"])
+
+
 def test_probe_refuses_a_bad_schedule():
     with pytest.raises(ValueError, match="must be >= 1"):
         run_critic_probe(_learner(), iterations=0, every=1)

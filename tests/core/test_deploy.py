@@ -31,3 +31,12 @@ def test_a_prior_is_not_a_deployable_policy(tmp_path):
     save_prior(tmp_path / "prior", PriorModel(prior_config(tiny_run_config("graft").model)))
     with pytest.raises(CheckpointError, match="config.json: expected a 'policy' checkpoint"):
         load_policy(tmp_path / "prior")
+
+
+def test_leaving_out_a_config_section_that_does_not_exist_is_refused(tmp_path):
+    from graft_core.checkpoint import save_checkpoint
+
+    policy = GraftPolicy(tiny_run_config("rl-cp").model)
+    with pytest.raises(ValueError, match="no model config sections"):
+        save_checkpoint(tmp_path / "x", policy.state_dict(), policy.cfg, "policy", drop_model_sections=("critics",))
+    assert not (tmp_path / "x").exists()

@@ -232,12 +232,12 @@ TROUBLE = {
 def test_recoverable_is_a_judgement(name: str) -> None:
     env = sim.make(name, render=False)
     obs, info = env.reset(seed=0)
-    assert env.recoverable() is True and info["recoverable"] is True
+    assert env.recoverable() is True and info["recoverable"] is True and env.trouble_reason() is None
     assert not env.in_trouble()
     info = TROUBLE[name](env, obs)
     # Not recoverable because of the task's own sign of trouble: nothing irreversible, and time is left.
     assert env.terminal_failure is None and not env.late()
-    assert env.in_trouble()
+    assert env.in_trouble() and env.trouble_reason() == "in_trouble"
     assert env.recoverable() is False
     if info is not None:  # driven there by actions: the step's info says so too
         assert info["recoverable"] is False
@@ -289,5 +289,7 @@ def test_late_leaves_the_expert_its_margin(name: str) -> None:
     env.steps = env.max_steps - env.takeover_margin_steps - 1
     assert not env.late()
     env.steps += 1
-    assert env.late() and not env.recoverable()
+    assert env.late() and not env.recoverable() and env.trouble_reason() == "late"
+    env.terminal_failure = "collision"
+    assert env.trouble_reason() == "terminal"  # the irreversible failure names it first
     assert 0 < env.takeover_margin_steps < env.max_steps / 2  # the policy keeps most of the episode
