@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         from console.commands.train import parse_overrides
 
         merged = {section: dict(values) for section, values in spec.overrides.items()}
-        for section, values in parse_overrides(args.overrides).items():
+        for section, values in parse_overrides(args.overrides, "graft bench critic").items():
             merged.setdefault(section, {}).update(values)
         spec = dataclasses.replace(spec, overrides=merged)
     policy = trained_policy(args.run)[0] if args.policy == "trained" else policy_from_prior(spec.prior_dir, spec.method)

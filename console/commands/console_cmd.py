@@ -21,8 +21,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--demos-dir", default=None, help="shared MCAP demonstrations (default: recorded per run)")
     parser.add_argument("--num-demos", type=int, default=10, help="demonstrations per run")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="episode length (default: the task's)")
+    parser.add_argument("--overrides", default="{}", help='run settings as JSON, e.g. {"replay": {"batch_size": 32}}')
     parser.add_argument(
-        "--overrides", default="{}", help='run-config tweaks as JSON, e.g. {"replay": {"batch_size": 32}}'
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="one run setting for every run this console starts, as `graft train --set` (e.g. learner.lambda_q=0)",
     )
     parser.add_argument("--token", default=None, help="access token when serving other hosts (default: generated)")
     parser.add_argument("--start", action="store_true", help="start a run on the default task right away")
@@ -38,13 +43,14 @@ def run(args: argparse.Namespace) -> int:
     from console.server.settings import ServerSettings, is_loopback
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 
+    overrides = run_settings(args.overrides, args.set)
     config = ManagerConfig(
         runs_dir=Path(args.runs_dir),
         prior_dir=args.prior_dir or str(DEFAULT_PRIOR_DIR),
         demos_dir=args.demos_dir,
         num_demos=args.num_demos,
         max_episode_steps=args.max_episode_steps,
-        overrides=json.loads(args.overrides),
+        overrides=overrides,
     )
     settings = ServerSettings.for_host(args.host, args.port, args.viser_port, args.token)
     manager = RunManager(config)
@@ -66,3 +72,17 @@ def run(args: argparse.Namespace) -> int:
         manager.start(StartRequest(simulated_human=args.simulated_human))
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
     return 0
+
+
+def run_settings(overrides_json: str, items: list[str]) -> dict[str, dict]:
+    """--overrides JSON merged with --set items (these win), checked before anything is served."""
+    from console.commands.train import checked_overrides, parse_overrides
+
+    try:
+        overrides = json.loads(overrides_json)
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"graft console: --overrides is not JSON ({err})") from None
+    overrides = checked_overrides(overrides, "graft console")
+    for section, values in parse_overrides(items, "graft console").items():
+        overrides.setdefault(section, {}).update(values)
+    return overrides

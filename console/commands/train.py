@@ -40,25 +40,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def parse_overrides(items: list[str]) -> dict[str, dict]:
+def parse_overrides(items: list[str], command: str = "graft train") -> dict[str, dict]:
     """["learner.lambda_q=0.1", ...] -> {"learner": {"lambda_q": 0.1}}, checked against the run config."""
-    from console.run_factory import RunSpec, run_config_for
-
     overrides: dict[str, dict] = {}
     for item in items:
         name, sep, text = item.partition("=")
         section, dot, key = name.partition(".")
         if not sep or not dot or not section or not key:
-            raise SystemExit(f"graft train: --set wants SECTION.KEY=VALUE, got {item!r}")
+            raise SystemExit(f"{command}: --set wants SECTION.KEY=VALUE, got {item!r}")
         try:
             value = json.loads(text)
         except json.JSONDecodeError:
             value = text
         overrides.setdefault(section, {})[key] = value
+    return checked_overrides(overrides, command)
+
+
+def checked_overrides(overrides: dict, command: str = "graft train") -> dict[str, dict]:
+    """`overrides` ({section: {key: value}}) with ints widened to floats where a float is wanted; an unknown
+    setting, a value of the wrong type or outside a setting's choices ends the command with its name."""
+    from console.run_factory import RunSpec, run_config_for
+
+    if not isinstance(overrides, dict) or not all(isinstance(v, dict) for v in overrides.values()):
+        raise SystemExit(f"{command}: run settings are {{section: {{key: value}}}}, got {overrides!r}")
     try:
         run_config_for(RunSpec(overrides=overrides))
     except (AttributeError, TypeError) as err:
-        raise SystemExit(f"graft train: unknown setting in --set {items}: {err}") from None
+        raise SystemExit(f"{command}: unknown setting in {overrides}: {err}") from None
     defaults = run_config_for(RunSpec())
     for section, values in overrides.items():
         hints = typing.get_type_hints(type(getattr(defaults, section)))
@@ -68,9 +76,9 @@ def parse_overrides(items: list[str]) -> dict[str, dict]:
             if want is float and type(got) is int:
                 values[key] = float(got)
             elif type(got) is not want:
-                raise SystemExit(f"graft train: --set {section}.{key} wants a {want.__name__}, got {got!r}")
+                raise SystemExit(f"{command}: setting {section}.{key} wants a {want.__name__}, got {got!r}")
             if choices and got not in choices:
-                raise SystemExit(f"graft train: --set {section}.{key} is one of {list(choices)}, got {got!r}")
+                raise SystemExit(f"{command}: setting {section}.{key} is one of {list(choices)}, got {got!r}")
     return overrides
 
 

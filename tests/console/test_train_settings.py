@@ -70,3 +70,19 @@ def test_a_shared_demonstrations_folder_gives_each_run_its_own_tasks_demonstrati
     (tmp_path / "episode_000009.mcap").write_bytes(b"not a log")
     with pytest.raises(RuntimeError, match="episode_000009.mcap"):
         task_demonstrations(tmp_path, "petri_dish_delid")
+
+
+def test_console_run_settings_merge_json_and_set_and_are_checked_at_launch():
+    from console.commands.console_cmd import run_settings
+
+    merged = run_settings('{"replay": {"batch_size": 32}, "learner": {"lambda_q": 1}}', ["learner.lambda_q=0"])
+    assert merged == {"replay": {"batch_size": 32}, "learner": {"lambda_q": 0.0}}  # --set wins, ints widened
+    assert type(merged["learner"]["lambda_q"]) is float
+    for overrides, items, message in (
+        ("{", [], "--overrides is not JSON"),
+        ('{"learner": {"nope": 1}}', [], "graft console: unknown setting"),
+        ('{"learner": 3}', [], r"run settings are \{section"),
+        ("{}", ["replay.recorded_demo_share=lots"], "graft console: setting replay.recorded_demo_share wants a float"),
+    ):
+        with pytest.raises(SystemExit, match=message):
+            run_settings(overrides, items)
