@@ -45,9 +45,11 @@ def guard_origin(server: viser.ViserServer) -> None:
             allowed = False
         if allowed:
             return
-        await websocket.close(REFUSED_CLOSE_CODE, REFUSED_REASON)
-        infra._live_connections.pop(client_id, None)  # viser's own teardown runs only after its message loop
+        # viser's own teardown runs only after its message loop, which this connection never reaches; the
+        # client state goes before the close frame, so no one sees the close while the state is still there.
+        infra._live_connections.pop(client_id, None)
         infra._client_state_from_id.pop(client_id, None)
+        await websocket.close(REFUSED_CLOSE_CODE, REFUSED_REASON)
         raise RefusedOrigin(client_id)
 
     logging.getLogger("websockets.server").addFilter(_QuietRefusals())
