@@ -96,8 +96,9 @@ def changed_settings(recorded: object, current: dict) -> list[str]:
     return changed
 
 
-def checked_cell(path: Path, prior: dict[str, str], settings: dict) -> dict:
-    """A finished cell's cell.json, refused when another prior or other learning settings made it.
+def checked_cell(path: Path, prior: dict[str, str], settings: dict, cfg: SuccessBenchConfig) -> dict:
+    """A finished cell's cell.json, refused when another prior, other learning settings or another protocol
+    (`check_finished_protocol`) made it.
 
     `prior` is `prior_identity`; cells made before the config was fingerprinted record only the weights'.
     """
@@ -109,6 +110,7 @@ def checked_cell(path: Path, prior: dict[str, str], settings: dict) -> dict:
                 "give the new prior its own --out"
             )
     check_settings(path, cell.get("settings"), settings)
+    check_finished_protocol(path, cell, cfg)
     return cell
 
 
@@ -194,9 +196,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     done = run_dir / "cell.json"
     prior, settings = prior_identity(cfg.prior_dir), learning_settings(method)
     if done.exists():
-        cell = checked_cell(done, prior, settings)
-        check_finished_protocol(done, cell, cfg)
-        return cell
+        return checked_cell(done, prior, settings, cfg)
     started = run_dir / SETTINGS_FILE
     version = sim.TASKS[task].version
     if started.exists():  # an interrupted cell resumes only under the settings it started with
@@ -305,9 +305,7 @@ def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
             for method in cfg.methods:
                 path = cell_dir(cfg, task, method, seed) / "cell.json"
                 if path.exists():
-                    cell = checked_cell(path, prior, learning_settings(method))
-                    check_finished_protocol(path, cell, cfg)
-                    cells.append(cell)
+                    cells.append(checked_cell(path, prior, learning_settings(method), cfg))
     return cells
 
 

@@ -16,7 +16,7 @@ def evaluate(
     """Run the expert state-only on `seeds` episodes; returns successes (and per episode), mean length and
     failure modes. `watch(episode, env)`, if given, sees the task before every action."""
     env = sim.make(task, render=False)
-    successes, lengths, failures, succeeded = 0, [], collections.Counter(), []
+    lengths, failures, succeeded = [], collections.Counter(), []
     for episode, seed in enumerate(range(first_seed, first_seed + seeds)):
         obs, _ = env.reset(seed=seed)
         expert = sim.make_expert(env, noise=noise, seed=seed)
@@ -26,12 +26,11 @@ def evaluate(
                 watch(episode, env)
             obs, _, terminated, truncated, info = env.step(expert.act(obs))
         succeeded.append(bool(info["success"]))
-        successes += info["success"]
         lengths.append(info["steps"])
         if not info["success"]:
             failures[info["failure_mode"]] += 1
     return {
-        "successes": successes,
+        "successes": sum(succeeded),
         "succeeded": succeeded,
         "episodes": seeds,
         "mean_steps": sum(lengths) / len(lengths),

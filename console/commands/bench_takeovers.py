@@ -74,4 +74,3 @@ def _what_was_watched(args: argparse.Namespace) -> dict:
     kind = config.get("kind")
     method = (args.method or "graft") if kind == "prior" else config.get("meta", {}).get("method")
     return {**head, "watched": str(args.policy), "kind": kind, "method": method, **prior_identity(args.policy)}
-    return 0

@@ -50,6 +50,18 @@ def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates
     }
 
 
+def _cell_folder(cfg, task, method, seed=0):
+    folder = cell_dir(cfg, task, method, seed)
+    folder.mkdir(parents=True)
+    return folder
+
+
+def _recorded_cell(cfg, method, task, seed=0):
+    """A finished cell as this code, prior and settings would record it."""
+    cell = {**_cell(method, task, seed, 1, 0.1), **prior_identity(cfg.prior_dir)}
+    return {**cell, "settings": learning_settings(method)}
+
+
 def _cfg(tmp_path, **kw):
     return SuccessBenchConfig(out_dir=tmp_path, methods=("rl-cp", "graft"), tasks=("liquid_transfer",), **kw)
 
@@ -96,8 +108,7 @@ def test_a_cell_records_the_machine_it_ran_on():
 
 def test_per_cell_table_splits_training_at_the_first_publication(tmp_path):
     cfg = _cfg(tmp_path, seeds=(0,))
-    folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
-    folder.mkdir(parents=True)
+    folder = _cell_folder(cfg, "liquid_transfer", "rl-cp")
     episodes = [(0, True), (0, False), (0, True), (1, False), (2, True), (3, False), (3, False)]
     rows = [
         {"kind": "episode", "episode": i, "policy_version": v, "autonomous_success": ok}
@@ -142,8 +153,7 @@ def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path,
         **prior_identity(cfg.prior_dir),
         "settings": learning_settings("rl-cp"),
     }
-    folder = cell_dir(cfg, "liquid_transfer", "rl-cp", 0)
-    folder.mkdir(parents=True)
+    folder = _cell_folder(cfg, "liquid_transfer", "rl-cp")
     (folder / "cell.json").write_text(json.dumps(cell))
     rows = [
         {
@@ -202,8 +212,7 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
     (prior / "model.safetensors").write_bytes(b"weights of the new prior")
     (prior / "config.json").write_text('{"model": {}}')
     cfg = SuccessBenchConfig(out_dir=tmp_path / "out", prior_dir=prior)
-    folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
-    folder.mkdir(parents=True)
+    folder = _cell_folder(cfg, "liquid_transfer", "graft")
     settings = learning_settings("graft")
     same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), **prior_identity(prior), "settings": settings}
     other_q = {**settings, "learner": {**settings["learner"], "lambda_q": 0.1}}
@@ -231,8 +240,7 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
 
 def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp_path):
     cfg = SuccessBenchConfig(out_dir=tmp_path)
-    folder = cell_dir(cfg, "petri_dish_delid", "rl-cp", 0)
-    folder.mkdir(parents=True)
+    folder = _cell_folder(cfg, "petri_dish_delid", "rl-cp")
     started = learning_settings("rl-cp")
     started["learner"]["lambda_gen"] = 1.0
     (folder / SETTINGS_FILE).write_text(json.dumps(started))
@@ -245,10 +253,8 @@ def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp
 
 def test_a_cell_made_under_another_budget_sim_speed_or_evaluation_is_refused(tmp_path):
     cfg = SuccessBenchConfig(out_dir=tmp_path)
-    folder = cell_dir(cfg, "liquid_transfer", "graft", 0)
-    folder.mkdir(parents=True)
-    same = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), **prior_identity(cfg.prior_dir)}
-    same["settings"] = learning_settings("graft")
+    folder = _cell_folder(cfg, "liquid_transfer", "graft")
+    same = _recorded_cell(cfg, "graft", "liquid_transfer")
     for other, message in (
         ({"budget": {"env_steps": 1_500, "minutes": None}}, r"budget_steps 1500 \(now 27000\)"),
         ({"time_compression": 4.0}, r"time_compression 4.0 \(now 8.0\)"),
@@ -265,8 +271,7 @@ def test_a_cell_made_under_another_budget_sim_speed_or_evaluation_is_refused(tmp
 
 def test_an_interrupted_cell_resumes_only_under_the_budget_and_sim_speed_it_started_with(tmp_path):
     cfg = SuccessBenchConfig(out_dir=tmp_path)
-    folder = cell_dir(cfg, "petri_dish_delid", "rl-cp", 0)
-    folder.mkdir(parents=True)
+    folder = _cell_folder(cfg, "petri_dish_delid", "rl-cp")
     (folder / SETTINGS_FILE).write_text(json.dumps(learning_settings("rl-cp")))
     (folder / "budget.json").write_text(json.dumps({"env_steps": 1_500, "minutes": None}))  # a quick cell
     (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0}))
@@ -284,18 +289,15 @@ def test_a_cell_from_an_earlier_version_of_its_task_is_refused(tmp_path):
 
     assert sim.TASKS["centrifuge_tube_load"].version == 2  # its simulated human's cue changed
     cfg = SuccessBenchConfig(out_dir=tmp_path)
-    folder = cell_dir(cfg, "centrifuge_tube_load", "graft", 0)
-    folder.mkdir(parents=True)
-    cell = {**_cell("graft", "centrifuge_tube_load", 0, 1, 0.1), **prior_identity(cfg.prior_dir)}
-    cell["settings"] = learning_settings("graft")
+    folder = _cell_folder(cfg, "centrifuge_tube_load", "graft")
+    cell = _recorded_cell(cfg, "graft", "centrifuge_tube_load")
     (folder / "cell.json").write_text(json.dumps(cell))  # made before tasks had versions: version 1
     with pytest.raises(RuntimeError, match=r"task_version 1 \(now 2\)"):
         run_cell(cfg, "centrifuge_tube_load", "graft", 0, progress=False)
     (folder / "cell.json").write_text(json.dumps({**cell, "task_version": 2}))
     assert run_cell(cfg, "centrifuge_tube_load", "graft", 0, progress=False)["task_version"] == 2
     # An interrupted cell that started under version 1 does not finish under version 2.
-    started = cell_dir(cfg, "centrifuge_tube_load", "rl-cp", 0)
-    started.mkdir(parents=True)
+    started = _cell_folder(cfg, "centrifuge_tube_load", "rl-cp")
     (started / SETTINGS_FILE).write_text(json.dumps(learning_settings("rl-cp")))
     with pytest.raises(RuntimeError, match=r"task_version 1 \(now 2\)"):
         run_cell(cfg, "centrifuge_tube_load", "rl-cp", 0, progress=False)

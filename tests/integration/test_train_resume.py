@@ -44,6 +44,14 @@ def _train(args: list[str]) -> subprocess.Popen:
     )
 
 
+def _trained_run(prior, demos, run_dir, method: str, steps: int = 300) -> None:
+    """A short `graft train` run without the simulated human, trained to its end."""
+    args = ["--task", TASK, "--method", method, "--budget-steps", str(steps), "--run-dir", str(run_dir)]
+    proc = _train([*args, "--demos", str(demos), "--num-demos", "2", "--prior", str(prior), "--no-human"])
+    output, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, output
+
+
 def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_and_demos, tmp_path):
     prior, demos = tiny_prior_and_demos
     run_dir = tmp_path / "run"
@@ -127,10 +135,7 @@ def test_critic_probe_runs_on_a_recorded_run(tiny_prior_and_demos, tmp_path):
 
     prior, demos = tiny_prior_and_demos
     run_dir = tmp_path / "run"
-    args = ["--task", TASK, "--method", "rl-cp", "--budget-steps", "300", "--run-dir", str(run_dir)]
-    proc = _train([*args, "--demos", str(demos), "--num-demos", "2", "--prior", str(prior), "--no-human"])
-    output, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 0, output
+    _trained_run(prior, demos, run_dir, "rl-cp")
     out = tmp_path / "critic.json"
     probe = ["bench", "critic", str(run_dir), "--iterations", "3", "--every", "2", "--out", str(out)]
     rerank = ["--rerank", "1", "2", "--rerank-episodes", "1", "--learn", "0", "2"]
@@ -155,10 +160,7 @@ def test_a_trained_run_exports_without_its_training_machinery_and_the_export_eva
 
     prior, demos = tiny_prior_and_demos
     run_dir = tmp_path / "run"
-    args = ["--task", TASK, "--method", "graft", "--budget-steps", "300", "--run-dir", str(run_dir)]
-    proc = _train([*args, "--demos", str(demos), "--num-demos", "2", "--prior", str(prior), "--no-human"])
-    output, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 0, output
+    _trained_run(prior, demos, run_dir, "graft")
     learner_state = torch.load(run_dir / "checkpoints" / "learner.pt", weights_only=False)
     assert learner_state["critic"] and learner_state["iteration"] > 0, "the run has critics to leave behind"
 
