@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 console: $(STAMP)
-	$(VENV)/bin/graft console
+	$(VENV)/bin/graft console --start
 
 test: $(STAMP)
 	MUJOCO_GL=egl $(VENV)/bin/pytest -q
