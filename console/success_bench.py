@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import sim
+from console.cpu_clock import SittingClock
 from console.evaluation import evaluate
 from console.run_factory import RunSpec
 from console.training import Budget, open_run, train, trained_policy
@@ -197,9 +198,11 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     prior, settings = prior_identity(cfg.prior_dir), learning_settings(method)
     if done.exists():
         return checked_cell(done, prior, settings, cfg)
+    clock = SittingClock()  # this sitting's wall time and CPU steal, training and evaluation together
     started = run_dir / SETTINGS_FILE
     version = sim.TASKS[task].version
-    if started.exists():  # an interrupted cell resumes only under the settings it started with
+    resumed = started.exists()
+    if resumed:  # an interrupted cell resumes only under the settings it started with
         recorded = json.loads(started.read_text())
         started_version = recorded.pop(TASK_VERSION_KEY, 1) if isinstance(recorded, dict) else 1
         check_settings(started, recorded, settings)
@@ -245,6 +248,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "time_compression": cfg.time_compression,
         "task_version": version,
         "machine": machine_summary(),
+        "sitting": {**clock.summary(), "resumed": resumed},
         **prior,
         "settings": settings,
     }

@@ -39,7 +39,8 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     header = "| Method | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | Overall | Paper (final 10, overall) |"
     lines = [
         f"Success (%) over seeds {list(cfg.seeds)}: final 10 training episodes / frozen evaluation "
-        f"({cfg.eval_episodes} episodes); mean ± 95% interval over seeds; the paper's final 10 in brackets.",
+        f"({cfg.eval_episodes} episodes); mean ± 95% interval over seeds; the paper's final 10 in brackets. "
+        "Overall: the tasks' mean per seed, over the seeds that have every task.",
         "",
         header,
         "|" + "---|" * (len(tasks) + 3),
@@ -159,6 +160,23 @@ def _machine_name(machine: dict | None) -> str:
     return f"{machine['cpu']}, {machine['cores']} cores, bf16 {'yes' if machine['bf16'] else 'no'}"
 
 
+def _sitting_summary(cells: list[dict]) -> str:
+    """Wall time of the cells that record their last sitting, and the CPU share the host stole meanwhile."""
+    sittings = [c["sitting"] for c in cells if c.get("sitting")]
+    if not sittings:
+        return ""
+    wall = sum(s["wall_s"] for s in sittings)
+    text = f" Wall time, training and evaluation, of the {len(sittings)} cells that record it: {wall / 3600:.2f} h"
+    timed = [s for s in sittings if s.get("cpu_steal_share") is not None]
+    if timed:
+        steal = sum(s["wall_s"] * s["cpu_steal_share"] for s in timed) / max(sum(s["wall_s"] for s in timed), 1e-9)
+        text += f" (CPU time taken by the host meanwhile: {100 * steal:.0f} %)"
+    resumed = sum(bool(s.get("resumed")) for s in sittings)
+    if resumed:
+        text += f"; {resumed} of them resumed, timed from the resume"
+    return text + "."
+
+
 def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     """What each cell actually got: learner updates and the control-loop rate reached, mean over seeds."""
     grouped = _by_method_task(cfg, cells)
@@ -171,6 +189,7 @@ def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     ]
     machines = collections.Counter(_machine_name(c.get("machine")) for c in cells)
     lines[0] += " Machines: " + "; ".join(f"{name} ({n} cells)" for name, n in machines.most_common()) + "."
+    lines[0] += _sitting_summary(cells)
     for method in cfg.methods:
         row = [method]
         for task in cfg.tasks:

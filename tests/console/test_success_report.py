@@ -93,6 +93,12 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
     assert "Machines: not recorded (3 cells)." in compute
     cells[0]["machine"] = {"cpu": "AMD EPYC", "cores": 2, "bf16": False}
     assert "not recorded (2 cells); AMD EPYC, 2 cores, bf16 no (1 cells)" in compute_table(cfg, cells)
+    assert "Wall time" not in compute_table(cfg, cells)  # no cell records its sitting
+    cells[0]["sitting"] = {"wall_s": 5400.0, "cpu_steal_share": 0.3, "resumed": False}
+    cells[1]["sitting"] = {"wall_s": 1800.0, "cpu_steal_share": None, "resumed": True}
+    compute = compute_table(cfg, cells)
+    assert "of the 2 cells that record it: 2.00 h (CPU time taken by the host meanwhile: 30 %)" in compute
+    assert "1 of them resumed, timed from the resume" in compute
 
 
 def test_a_cell_records_the_machine_it_ran_on():

@@ -193,6 +193,8 @@ def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_d
     assert cell["env_steps"] >= 200 and cell["eval_episodes"] == 1 and cell["episodes"] >= 1
     assert cell["budget"]["env_steps"] == 200 and cell["time_compression"] == 8.0
     assert cell["task_version"] == sim.TASKS["centrifuge_tube_load"].version
+    # The sitting's wall time covers training and evaluation; a fresh cell is not a resumed one.
+    assert cell["sitting"]["wall_s"] >= cell["train_wall_s"] > 0 and cell["sitting"]["resumed"] is False
     folder = tmp_path / "runs" / "centrifuge_tube_load" / "rl-cp" / "s0"
     assert json.loads((folder / SETTINGS_FILE).read_text())["task_version"] == cell["task_version"]
     assert len(list((tmp_path / "demos" / "centrifuge_tube_load").glob("*.mcap"))) == 10
