@@ -316,14 +316,17 @@ def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
 def run_all(cfg: SuccessBenchConfig, progress: bool = True, on_cell=None) -> list[dict]:
     """Every cell in a fixed order (seed-major, so partial results cover every method early).
 
-    `on_cell(cells_so_far)` runs after each cell, so the table and curves are current after an interruption.
+    `on_cell(finished)` runs after each cell this sitting trains, with every finished cell of the grid, so the
+    table and curves are current after an interruption and never show fewer cells than are done (cells
+    finished in an earlier sitting are checked, not reported one by one).
     """
     check_config(cfg)
     cells = []
     for seed in cfg.seeds:
         for task in cfg.tasks:
             for method in cfg.methods:
+                trains = not (cell_dir(cfg, task, method, seed) / "cell.json").exists()
                 cells.append(run_cell(cfg, task, method, seed, progress))
-                if on_cell is not None:
-                    on_cell(list(cells))
+                if trains and on_cell is not None:
+                    on_cell(finished_cells(cfg))
     return cells

@@ -329,3 +329,29 @@ def test_changed_settings_names_each_difference():
         "learner.old_knob",
         "gone",
     ]
+
+
+def test_a_resumed_bench_reports_every_finished_cell_and_only_after_cells_it_trains(tmp_path, monkeypatch):
+    import console.success_bench as bench
+
+    cfg = SuccessBenchConfig(out_dir=tmp_path, methods=("rl-cp", "graft"), tasks=("liquid_transfer",), seeds=(0, 1))
+    for method, seed in (("rl-cp", 0), ("graft", 1)):  # finished in an earlier sitting, one of them late in the grid
+        _cell_folder(cfg, "liquid_transfer", method, seed).joinpath("cell.json").write_text(
+            json.dumps(_recorded_cell(cfg, method, "liquid_transfer", seed))
+        )
+    real_run_cell = bench.run_cell
+
+    def fake_run_cell(cfg, task, method, seed, progress=True):
+        done = cell_dir(cfg, task, method, seed) / "cell.json"
+        if not done.exists():  # "train" it: write what a finished cell records
+            done.parent.mkdir(parents=True, exist_ok=True)
+            done.write_text(json.dumps(_recorded_cell(cfg, method, task, seed)))
+        return real_run_cell(cfg, task, method, seed, progress)
+
+    monkeypatch.setattr(bench, "run_cell", fake_run_cell)
+    reports = []
+    cells = bench.run_all(cfg, progress=False, on_cell=reports.append)
+    assert [(c["method"], c["seed"]) for c in cells] == [("rl-cp", 0), ("graft", 0), ("rl-cp", 1), ("graft", 1)]
+    # Two cells trained in this sitting, so two reports; the first already holds the late finished cell.
+    assert [len(r) for r in reports] == [3, 4]
+    assert ("graft", 1) in [(c["method"], c["seed"]) for c in reports[0]]
