@@ -88,6 +88,10 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() < deadline, "the learner wrote no checkpoint after an update in time"
         time.sleep(0.2)
+    while not list((run_dir / "episodes").glob("*.partial")):  # kill mid-episode, with a log half written
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "no episode was under way"
+        time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in list_episode_logs(run_dir / "episodes")}
