@@ -26,6 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument(
         "--execute-steps", type=int, default=None, help="actions run per chunk before replanning (default: the task's)"
     )
+    evaluate.add_argument("--threads", type=int, default=None, help="torch threads for the policy (default: torch's)")
     evaluate.set_defaults(handler=run_eval)
 
     fit = subparsers.add_parser("open-loop", help="a policy's chunks against the scripted expert's, per action dim")
@@ -67,10 +68,17 @@ def policy_argument(path: Path, method: str | None):
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    import time
+
+    import torch
     from tqdm import tqdm
 
     from console.evaluation import evaluate
 
+    if args.threads is not None:
+        if args.threads < 1:
+            raise SystemExit(f"--threads must be at least 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     policy = policy_argument(args.policy, args.method)
     bar = tqdm(total=args.episodes, unit="episode")
 
@@ -78,14 +86,19 @@ def run_eval(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_postfix(success=f"{result.successes}/{done}")
 
+    start = time.perf_counter()
     result = evaluate(policy, args.task, args.episodes, args.seed, progress, args.execute_steps)
+    wall_s = time.perf_counter() - start
     bar.close()
     print(f"{args.task}: {result.successes}/{result.episodes} successes ({100 * result.success_rate:.1f}%)")
+    print(f"evaluated in {wall_s:.1f} s on {torch.get_num_threads()} torch threads ({sum(result.lengths)} steps)")
     print(f"failure modes: {result.failure_modes}")
     for view, share in result.grounding.items():
         print(f"grounding {view}: {share:.3f} of attention inside proposals (chance {result.chance[view]:.3f})")
     if args.out is not None:
-        args.out.write_text(json.dumps({**dataclasses.asdict(result), "success_rate": result.success_rate}, indent=2))
+        args.out.write_text(
+            json.dumps({**dataclasses.asdict(result), "success_rate": result.success_rate, "wall_s": wall_s}, indent=2)
+        )
     return 0
 
 

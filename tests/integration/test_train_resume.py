@@ -183,8 +183,16 @@ def test_a_trained_run_exports_without_its_training_machinery_and_the_export_eva
     start = policy_from_prior(prior, "graft").state_dict()
     assert any(not torch.equal(start[n], v) for n, v in deployed.state_dict().items()), "the prior was exported"
     result = tmp_path / "eval.json"
-    assert main(["eval", str(out), "--task", TASK, "--episodes", "1", "--out", str(result)]) == 0
-    assert json.loads(result.read_text())["episodes"] == 1
+    threads = torch.get_num_threads()
+    try:
+        assert main(["eval", str(out), "--task", TASK, "--episodes", "1", "--out", str(result), "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+        with pytest.raises(SystemExit, match="--threads must be at least 1, got 0"):
+            main(["eval", str(out), "--task", TASK, "--episodes", "1", "--threads", "0"])
+    finally:
+        torch.set_num_threads(threads)
+    evaluated = json.loads(result.read_text())
+    assert evaluated["episodes"] == 1 and evaluated["wall_s"] > 0
 
 
 def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_demos, tmp_path):
