@@ -221,6 +221,7 @@ def test_saved_masks_reach_the_log_and_the_learner(live, console_root):
     assert list(got) == ["1"]
 
 
+@pytest.mark.slow  # a live run (seconds)
 def test_takeover_steps_carry_h1_in_the_log(live, console_root):
     client, manager = live
     start_episode = manager.status()["episode"]
@@ -400,6 +401,7 @@ def test_runs_listing_skips_folders_it_cannot_serve(tmp_path, live):
             shutil.rmtree(runs_dir / name)
 
 
+@pytest.mark.slow  # a live run (seconds)
 def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_from_it(tmp_path):
     from console.run_manager import StartRequest
     from console.training import trained_policy

@@ -29,6 +29,7 @@ def _records(actions_from_state: bool, n: int = 60, length: int = 12):
     return records
 
 
+@pytest.mark.slow  # trains the probe's MLP (seconds)
 def test_state_probe_learns_actions_that_follow_the_state_and_not_noise():
     explained = state_probe(_records(True), steps=400).rms_error  # (A,)
     unexplained = state_probe(_records(False), steps=400).rms_error

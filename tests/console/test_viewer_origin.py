@@ -43,6 +43,7 @@ def _messages_until_closed(port: int, host: str = "127.0.0.1", **headers) -> tup
             return received, closed.rcvd.code
 
 
+@pytest.mark.slow  # a live run (seconds)
 def test_the_own_page_connects_and_gets_the_scene(port):
     received, code = _messages_until_closed(port, origin=f"http://127.0.0.1:{port}")
     assert code == 0 and received > 0
