@@ -257,6 +257,8 @@ def test_takeover_steps_carry_h1_in_the_log(live, console_root):
 
 def test_mark_success_ends_the_episode_with_that_outcome(live):
     client, manager = live
+    start_episode = manager.status()["episode"]  # earlier tests may have taken this one over
+    wait_for(lambda: manager.status()["episode"] > start_episode, 30)  # one the policy alone drives
     episode = manager.status()["episode"]
     response = client.post("/api/control/mark", json={"success": True}, headers=ALICE)
     assert response.status_code == 200
