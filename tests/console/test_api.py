@@ -257,8 +257,10 @@ def test_takeover_steps_carry_h1_in_the_log(live, console_root):
 
 def test_mark_success_ends_the_episode_with_that_outcome(live):
     client, manager = live
-    start_episode = manager.status()["episode"]  # earlier tests may have taken this one over
-    wait_for(lambda: manager.status()["episode"] > start_episode, 30)  # one the policy alone drives
+    # An episode the policy alone drives (earlier tests may have taken the current one over), marked once it has
+    # stepped: the environment's reset drops a verdict given before it, as one meant for the episode that ended.
+    started = manager.frame.episode  # the environment's count of resets
+    wait_for(lambda: manager.frame.episode > started and manager.frame.episode_step >= 1, 30, 0.01)
     episode = manager.status()["episode"]
     response = client.post("/api/control/mark", json={"success": True}, headers=ALICE)
     assert response.status_code == 200
