@@ -191,10 +191,15 @@ def cell_dir(cfg: SuccessBenchConfig, task: str, method: str, seed: int) -> Path
     return cfg.out_dir / "runs" / task / method / f"s{seed}"
 
 
+def cell_file(cfg: SuccessBenchConfig, task: str, method: str, seed: int) -> Path:
+    """The finished cell's record: it exists once, and only once, the cell is done."""
+    return cell_dir(cfg, task, method, seed) / "cell.json"
+
+
 def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progress: bool = True) -> dict:
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
-    done = run_dir / "cell.json"
+    done = cell_file(cfg, task, method, seed)
     prior, settings = prior_identity(cfg.prior_dir), learning_settings(method)
     if done.exists():
         return checked_cell(done, prior, settings, cfg)
@@ -307,7 +312,7 @@ def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
     for seed in cfg.seeds:
         for task in cfg.tasks:
             for method in cfg.methods:
-                path = cell_dir(cfg, task, method, seed) / "cell.json"
+                path = cell_file(cfg, task, method, seed)
                 if path.exists():
                     cells.append(checked_cell(path, prior, learning_settings(method), cfg))
     return cells
@@ -325,7 +330,7 @@ def run_all(cfg: SuccessBenchConfig, progress: bool = True, on_cell=None) -> lis
     for seed in cfg.seeds:
         for task in cfg.tasks:
             for method in cfg.methods:
-                trains = not (cell_dir(cfg, task, method, seed) / "cell.json").exists()
+                trains = not cell_file(cfg, task, method, seed).exists()
                 cells.append(run_cell(cfg, task, method, seed, progress))
                 if trains and on_cell is not None:
                     on_cell(finished_cells(cfg))
