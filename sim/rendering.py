@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 
 # Offscreen rendering needs a GL platform chosen before mujoco's renderer loads; EGL works headless.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -13,6 +14,21 @@ import numpy as np  # noqa: E402
 VIEWS = ("side", "wrist")
 GEOM_OBJECT = int(mujoco.mjtObj.mjOBJ_GEOM)  # a plain int: comparing an array with the enum goes element-wise
 
+# Mesa's software rasteriser (llvmpipe behind EGL) can crash when two threads issue GL calls at once, even
+# on separate contexts, and the console renders its live run in one thread while other work (an evaluation,
+# a probe) may render in another. Every GL call of this module (create, render, free) holds this lock. It is
+# re-entrant because the garbage collector may free a rig while its own thread holds the lock.
+GL_LOCK = threading.RLock()
+
+
+def _release_thread_context() -> None:
+    """Unbind this thread's GL context. An EGL context still current in one thread cannot be made current
+    in another (EGL_BAD_ACCESS), so a rig made in one thread could not render or be freed in the next."""
+    if os.environ.get("MUJOCO_GL", "").lower() == "egl":
+        from mujoco import egl
+
+        egl.EGL.eglReleaseThread()
+
 
 class CameraRig:
     """Renderers for both views (same size): one for RGB, one kept in segmentation mode, because switching
@@ -21,33 +37,58 @@ class CameraRig:
     def __init__(self, model: mujoco.MjModel, image_size: int) -> None:
         self.model = model
         self.image_size = image_size
-        self._rgb = mujoco.Renderer(model, image_size, image_size)
         self._segmentation: mujoco.Renderer | None = None
+        with GL_LOCK:
+            try:
+                self._rgb: mujoco.Renderer | None = mujoco.Renderer(model, image_size, image_size)
+            finally:
+                _release_thread_context()
 
     def rgb(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """{"side": uint8 (H, W, 3), "wrist": uint8 (H, W, 3)}."""
         images = {}
-        for view in VIEWS:
-            self._rgb.update_scene(data, camera=view)
-            images[view] = self._rgb.render()  # a fresh array each call: no copy needed
+        with GL_LOCK:
+            self._check_open()
+            try:
+                for view in VIEWS:
+                    self._rgb.update_scene(data, camera=view)
+                    images[view] = self._rgb.render()  # a fresh array each call: no copy needed
+            finally:
+                _release_thread_context()
         return images
 
     def geom_ids(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Per view, int32 (H, W) id of the geom seen at each pixel, -1 where no geom is seen."""
-        if self._segmentation is None:
-            self._segmentation = mujoco.Renderer(self.model, self.image_size, self.image_size)
-            self._segmentation.enable_segmentation_rendering()
         ids = {}
-        for view in VIEWS:
-            self._segmentation.update_scene(data, camera=view)
-            seg = self._segmentation.render()  # (H, W, 2): object id, object type
-            ids[view] = np.where(seg[..., 1] == GEOM_OBJECT, seg[..., 0], -1).astype(np.int32)
+        with GL_LOCK:
+            self._check_open()
+            try:
+                if self._segmentation is None:
+                    self._segmentation = mujoco.Renderer(self.model, self.image_size, self.image_size)
+                    self._segmentation.enable_segmentation_rendering()
+                for view in VIEWS:
+                    self._segmentation.update_scene(data, camera=view)
+                    seg = self._segmentation.render()  # (H, W, 2): object id, object type
+                    ids[view] = np.where(seg[..., 1] == GEOM_OBJECT, seg[..., 0], -1).astype(np.int32)
+            finally:
+                _release_thread_context()
         return ids
 
     def close(self) -> None:
-        self._rgb.close()
-        if self._segmentation is not None:
-            self._segmentation.close()
+        """Free both renderers (idempotent); also run when the rig is collected, so that freeing holds the lock."""
+        with GL_LOCK:
+            for renderer in (self._rgb, self._segmentation):
+                if renderer is not None:
+                    renderer.close()
+            self._rgb = self._segmentation = None
+
+    def _check_open(self) -> None:
+        if self._rgb is None:
+            raise RuntimeError("this camera rig was closed; its environment makes a new one when it renders next")
+
+    def __del__(self) -> None:
+        if getattr(self, "_rgb", None) is not None or getattr(self, "_segmentation", None) is not None:
+            self.close()
 
 
 def project_point(

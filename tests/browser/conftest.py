@@ -59,6 +59,9 @@ class Console:
         wait_for(lambda: self.server.started, 30)
 
     def stop(self) -> None:
+        # A run the browser started must not go on stepping beside the tests that follow.
+        if self.manager.state in ("starting", "running", "paused"):
+            self.manager.stop(wait=60)
         self.server.should_exit = True
         self.thread.join(60)
 

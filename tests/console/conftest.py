@@ -26,3 +26,6 @@ def live(console_root):
         wait_running(manager)
         wait_for(lambda: manager.status().get("episode", 0) >= 1, 60)
         yield client, manager
+        # Tests after this package must not share the machine (or the GL lock) with a run still stepping.
+        if manager.state in ("starting", "running", "paused"):
+            manager.stop(wait=60)
