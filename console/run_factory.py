@@ -48,7 +48,8 @@ class RunSpec:
     num_demos: int = 10
     simulated_human: bool = True  # headless runs: the scripted expert steps in when recovery is unlikely
     updates_per_env_step: float | None = None  # headless pacing of learner updates to env steps
-    realtime_hz: float | None = None  # console: hold the control loop at this rate
+    realtime_hz: float | None = None  # hold the control loop at this rate (the console's 10 Hz, the bench's sim speed)
+    catch_up_s: float = 0.0  # lost time the loop may make up (the bench's sim clock); 0: each step a period apart
     learner_threads: int = 1
     overrides: dict = field(default_factory=dict)  # run-config tweaks, e.g. {"replay": {"batch_size": 32}}
 
@@ -177,7 +178,7 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
         actor,
         learner,
         run_dir,
-        RuntimeConfig(spec.updates_per_env_step, spec.learner_threads, 1, spec.realtime_hz),
+        RuntimeConfig(spec.updates_per_env_step, spec.learner_threads, 1, spec.realtime_hz, spec.catch_up_s),
         intervener,
         meta={"task": spec.task, "method": spec.method, "seed": spec.seed},
         first_episode=len(episodes),

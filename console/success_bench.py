@@ -48,6 +48,9 @@ class SuccessBenchConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     budget_steps: int = 27_000  # the paper's 45 minutes at 10 Hz
     time_compression: float = 8.0  # sim steps this many times faster than real time
+    # Lost time the control loop may make up (schedule.RateSchedule): a replan's sampling overruns its period,
+    # and a sim clock, unlike a robot, can run the next steps back to back to keep its 10 Hz x compression.
+    catch_up_s: float = 1.0
     eval_episodes: int = 50
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
@@ -66,6 +69,7 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
         seeds=(0,),
         budget_steps=1_500,
         time_compression=8.0,
+        catch_up_s=1.0,
         eval_episodes=5,
     )
 
@@ -125,21 +129,25 @@ def check_settings(path: Path, recorded: object, current: dict) -> None:
 
 
 def protocol(cfg: SuccessBenchConfig, task: str) -> dict:
-    """What makes cells comparable beside the prior and the learning settings: budget, sim speed, evaluation
-    size and the task's version (how its episodes are judged, the simulated human's cue included)."""
+    """What makes cells comparable beside the prior and the learning settings: budget, sim speed and its
+    pacing, evaluation size and the task's version (how its episodes are judged, the simulated human's cue
+    included)."""
     return {
         "budget_steps": cfg.budget_steps,
         "time_compression": cfg.time_compression,
+        "catch_up_s": cfg.catch_up_s,
         "eval_episodes": cfg.eval_episodes,
         "task_version": sim.TASKS[task].version,
     }
 
 
 def check_finished_protocol(path: Path, cell: dict, cfg: SuccessBenchConfig) -> None:
-    """A finished cell made under another budget, sim speed, evaluation size or task version is refused."""
+    """A finished cell made under another budget, sim speed or pacing, evaluation size or task version is
+    refused. Cells from before the pacing was recorded were paced step by step (catch_up_s 0)."""
     recorded = {
         "budget_steps": (cell.get("budget") or {}).get("env_steps"),
         "time_compression": cell.get("time_compression"),
+        "catch_up_s": cell.get("catch_up_s", 0.0),
         "eval_episodes": cell.get("eval_episodes"),
         "task_version": cell.get("task_version", 1),  # cells from before tasks had versions: version 1
     }
@@ -147,17 +155,19 @@ def check_finished_protocol(path: Path, cell: dict, cfg: SuccessBenchConfig) -> 
 
 
 def check_started_protocol(run_dir: Path, task_version: int, cfg: SuccessBenchConfig, task: str) -> None:
-    """An interrupted cell resumes only under the budget, sim speed and task version it started with (its
-    budget.json, run.json and settings.json say them), so a cell stopped part-way is never finished under
-    others."""
+    """An interrupted cell resumes only under the budget, sim speed and pacing and task version it started
+    with (its budget.json, run.json and settings.json say them), so a cell stopped part-way is never finished
+    under others."""
     recorded = {"task_version": task_version}
     budget = run_dir / "budget.json"
     if budget.exists():
         recorded["budget_steps"] = json.loads(budget.read_text()).get("env_steps")
     spec = run_dir / "run.json"
     if spec.exists():
-        hz = json.loads(spec.read_text()).get("realtime_hz")
+        saved = json.loads(spec.read_text())
+        hz = saved.get("realtime_hz")
         recorded["time_compression"] = None if hz is None else hz / 10.0
+        recorded["catch_up_s"] = saved.get("catch_up_s", 0.0)
     current = protocol(cfg, task)
     _refuse_other_protocol(run_dir, recorded, {k: current[k] for k in recorded})
 
@@ -223,6 +233,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         demos_dir=portable_path(cfg.out_dir / "demos" / task),
         simulated_human=True,
         realtime_hz=10.0 * cfg.time_compression,
+        catch_up_s=cfg.catch_up_s,
         learner_threads=cfg.learner_threads,
     )
     _ensure_demos(cfg, task)
@@ -251,6 +262,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "grounding_chance": result.chance,
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
+        "catch_up_s": cfg.catch_up_s,
         "task_version": version,
         "machine": machine_summary(),
         "sitting": {**clock.summary(), "resumed": resumed},
@@ -303,6 +315,8 @@ def check_config(cfg: SuccessBenchConfig) -> None:
             raise ValueError(f"unknown or no {kind}s {unknown or list(given)}; choose from {list(known)}")
     if not cfg.seeds or cfg.budget_steps <= 0 or cfg.time_compression <= 0 or cfg.eval_episodes <= 0:
         raise ValueError("seeds, a positive budget, time compression and eval episode count are required")
+    if cfg.catch_up_s < 0:
+        raise ValueError(f"catch_up_s must be 0 or more, got {cfg.catch_up_s}")
 
 
 def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:

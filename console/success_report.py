@@ -177,6 +177,12 @@ def _sitting_summary(cells: list[dict]) -> str:
     return text + "."
 
 
+def _pacing(cfg: SuccessBenchConfig) -> str:
+    if cfg.catch_up_s > 0:
+        return f"the loop making up to {cfg.catch_up_s:g} s of lost time (caught-up pacing)."
+    return "every step at least a period after the last (step-paced)."
+
+
 def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     """What each cell actually got: learner updates and the control-loop rate reached, mean over seeds."""
     grouped = _by_method_task(cfg, cells)
@@ -253,7 +259,8 @@ def write_report(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     text = "\n\n".join(
         [
             f"{len(cells)} of {total} cells finished. Budget: {cfg.budget_steps} env steps per cell = "
-            f"{cfg.robot_minutes:.1f} robot minutes at 10 Hz, sim at up to {cfg.time_compression:g}x real time.",
+            f"{cfg.robot_minutes:.1f} robot minutes at 10 Hz, sim at up to {cfg.time_compression:g}x real time, "
+            + _pacing(cfg),
             markdown_table(cfg, cells),
             grounding_table(cfg, cells),
             compute_table(cfg, cells),

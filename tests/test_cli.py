@@ -40,3 +40,15 @@ def test_pretrain_refuses_the_lookahead_objective_without_keypoints(tmp_path):
     with pytest.raises(SystemExit, match="--lookahead-weight 1.0 needs --keypoints"):
         main(["pretrain", "--out", str(tmp_path / "run"), "--keypoints", "0", "--lookahead-weight", "1"])
     assert not (tmp_path / "run").exists()  # refused before any demonstration is recorded
+
+
+def test_train_refuses_a_negative_catch_up_and_a_resume_keeps_its_own_pacing(tmp_path):
+    with pytest.raises(SystemExit, match="--catch-up-s must be 0 or more, got -1.0"):
+        main(["train", "--budget-steps", "10", "--realtime-hz", "80", "--catch-up-s", "-1", "--run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="drop --catch-up-s"):
+        main(["train", "--resume", str(tmp_path), "--catch-up-s", "1"])
+
+
+def test_bench_success_paces_by_catching_up_one_second_by_default():
+    args = build_parser().parse_args(["bench", "success"])
+    assert (args.time_compression, args.catch_up_s) == (8.0, 1.0)

@@ -25,6 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all four)")
     parser.add_argument("--budget-steps", type=int, default=27_000, help="env steps per cell (27000 = 45 min at 10 Hz)")
     parser.add_argument("--time-compression", type=float, default=8.0, help="sim speed over real time")
+    parser.add_argument(
+        "--catch-up-s",
+        type=float,
+        default=1.0,
+        help="seconds of lost time the control loop may make up by stepping back to back (0: step-paced)",
+    )
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table and curves")
 
@@ -41,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
             seeds=tuple(args.seeds),
             budget_steps=args.budget_steps,
             time_compression=args.time_compression,
+            catch_up_s=args.catch_up_s,
             eval_episodes=args.eval_episodes,
         )
         if args.tasks:

@@ -31,6 +31,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--realtime-hz", type=float, default=None, help="hold the control loop to at most this rate (the bench: 80)"
     )
     parser.add_argument(
+        "--catch-up-s",
+        type=float,
+        default=0.0,
+        help="with --realtime-hz, seconds of lost time the loop may make up by stepping back to back "
+        "(the bench: 1; 0: every step at least a period after the last, as on a robot)",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -94,6 +101,7 @@ RUN_DEFINING = {
     "no_human": False,
     "learner_threads": 1,
     "realtime_hz": None,
+    "catch_up_s": 0.0,
     "set": [],
     "run_dir": None,
 }
@@ -105,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.realtime_hz is not None and args.realtime_hz <= 0:
         raise SystemExit(f"graft train: --realtime-hz must be above 0, got {args.realtime_hz}")
+    if args.catch_up_s < 0:
+        raise SystemExit(f"graft train: --catch-up-s must be 0 or more, got {args.catch_up_s}")
     if args.resume is not None:
         given = [
             f"--{name.replace('_', '-')}" for name, default in RUN_DEFINING.items() if getattr(args, name) != default
@@ -129,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
             "learner_threads": args.learner_threads,
             "num_demos": args.num_demos,
             "realtime_hz": args.realtime_hz,
+            "catch_up_s": args.catch_up_s,
             "overrides": parse_overrides(args.set),
         }
         if args.demos is not None:

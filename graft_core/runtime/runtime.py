@@ -29,6 +29,7 @@ from graft_core.runtime.interventions import Intervener
 from graft_core.runtime.learner_thread import LearnerThread
 from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics
 from graft_core.runtime.recorder import EpisodeRecorder
+from graft_core.runtime.schedule import RateSchedule
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,8 @@ class RuntimeConfig:
     updates_per_env_step: float | None = None  # headless pacing: the actor waits for the learner (None: free)
     learner_threads: int = 1  # torch threads of the learner thread
     actor_threads: int = 1  # torch threads of the actor (the caller's thread)
-    realtime_hz: float | None = None  # console mode: hold the control loop to this rate
+    realtime_hz: float | None = None  # hold the control loop to this rate (None: as fast as it steps)
+    catch_up_s: float = 0.0  # lost time the loop may make up by stepping back to back (schedule.RateSchedule)
 
 
 class AdaptationRuntime:
@@ -124,8 +126,7 @@ class AdaptationRuntime:
             episode_id, obs, episode_log_path(self.log_dir, self.episode_index), {**self.meta, "seed": seed}
         )
         terminated = truncated = False
-        period = None if self.cfg.realtime_hz is None else 1.0 / self.cfg.realtime_hz
-        next_tick = time.monotonic()
+        schedule = None if self.cfg.realtime_hz is None else RateSchedule(self.cfg.realtime_hz, self.cfg.catch_up_s)
         judged_by = None
         while not (terminated or truncated):
             if self._stop.is_set() or self.learner_thread.error is not None:
@@ -154,11 +155,8 @@ class AdaptationRuntime:
             recorder.step(action, reward, intervened, obs, step_info)
             if self._reset_request.is_set():
                 truncated = True
-            if period is not None:
-                # After a stall (a pause, a slow step) the schedule restarts from now instead of
-                # running the missed steps back to back.
-                next_tick = max(next_tick + period, time.monotonic())
-                time.sleep(max(0.0, next_tick - time.monotonic()))
+            if schedule is not None:
+                schedule.wait()
         success = bool(info.get("success", False))
         failure = None if success else info.get("failure_mode") or ("reset" if self._reset_request.is_set() else None)
         episode_info: dict = {"policy_version": self.actor.policy_version}

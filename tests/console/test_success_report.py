@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -43,9 +44,10 @@ def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates
         "grounding_chance": {"side": chance, "wrist": chance},
         "learner_updates": updates,
         "loop_hz": hz,
-        # the default protocol: the full budget, 8x sim speed, 50 evaluation episodes
+        # the default protocol: the full budget, 8x sim speed caught up to 1 s, 50 evaluation episodes
         "budget": {"env_steps": 27_000, "minutes": None},
         "time_compression": 8.0,
+        "catch_up_s": 1.0,
         "eval_episodes": 50,
     }
 
@@ -234,6 +236,12 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
             run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
     (folder / "cell.json").write_text(json.dumps(same))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
+    # A cell from before the pacing was recorded was step-paced: it belongs to a catch_up_s 0 table.
+    step_paced = {k: v for k, v in same.items() if k != "catch_up_s"}
+    (folder / "cell.json").write_text(json.dumps(step_paced))
+    with pytest.raises(RuntimeError, match=r"catch_up_s 0.0 \(now 1.0\)"):
+        run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
+    assert run_cell(dataclasses.replace(cfg, catch_up_s=0.0), "liquid_transfer", "graft", 0, progress=False)
     # A setting added after the cell was made (so not recorded in it) is not a change.
     older = {**settings, "learner": {k: v for k, v in settings["learner"].items() if k != "critic_action_noise"}}
     (folder / "cell.json").write_text(json.dumps({**same, "settings": older}))
@@ -257,13 +265,14 @@ def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp
     assert not (folder / "cell.json").exists()
 
 
-def test_a_cell_made_under_another_budget_sim_speed_or_evaluation_is_refused(tmp_path):
+def test_a_cell_made_under_another_budget_sim_speed_pacing_or_evaluation_is_refused(tmp_path):
     cfg = SuccessBenchConfig(out_dir=tmp_path)
     folder = _cell_folder(cfg, "liquid_transfer", "graft")
     same = _recorded_cell(cfg, "graft", "liquid_transfer")
     for other, message in (
         ({"budget": {"env_steps": 1_500, "minutes": None}}, r"budget_steps 1500 \(now 27000\)"),
         ({"time_compression": 4.0}, r"time_compression 4.0 \(now 8.0\)"),
+        ({"catch_up_s": 0.0}, r"catch_up_s 0.0 \(now 1.0\)"),
         ({"eval_episodes": 5}, r"eval_episodes 5 \(now 50\)"),
     ):
         (folder / "cell.json").write_text(json.dumps({**same, **other}))
@@ -273,19 +282,28 @@ def test_a_cell_made_under_another_budget_sim_speed_or_evaluation_is_refused(tmp
             finished_cells(SuccessBenchConfig(out_dir=tmp_path, methods=("graft",), tasks=("liquid_transfer",)))
     (folder / "cell.json").write_text(json.dumps(same))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
+    # A cell from before the pacing was recorded was step-paced: it belongs to a catch_up_s 0 table.
+    step_paced = {k: v for k, v in same.items() if k != "catch_up_s"}
+    (folder / "cell.json").write_text(json.dumps(step_paced))
+    with pytest.raises(RuntimeError, match=r"catch_up_s 0.0 \(now 1.0\)"):
+        run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
+    assert run_cell(dataclasses.replace(cfg, catch_up_s=0.0), "liquid_transfer", "graft", 0, progress=False)
 
 
-def test_an_interrupted_cell_resumes_only_under_the_budget_and_sim_speed_it_started_with(tmp_path):
+def test_an_interrupted_cell_resumes_only_under_the_budget_sim_speed_and_pacing_it_started_with(tmp_path):
     cfg = SuccessBenchConfig(out_dir=tmp_path)
     folder = _cell_folder(cfg, "petri_dish_delid", "rl-cp")
     (folder / SETTINGS_FILE).write_text(json.dumps(learning_settings("rl-cp")))
     (folder / "budget.json").write_text(json.dumps({"env_steps": 1_500, "minutes": None}))  # a quick cell
-    (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0}))
+    (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0, "catch_up_s": 1.0}))
     with pytest.raises(RuntimeError, match=r"another protocol \(budget_steps 1500 \(now 27000\)\)"):
         run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
     (folder / "budget.json").write_text(json.dumps({"env_steps": 27_000, "minutes": None}))
-    (folder / "run.json").write_text(json.dumps({"realtime_hz": 40.0}))
+    (folder / "run.json").write_text(json.dumps({"realtime_hz": 40.0, "catch_up_s": 1.0}))
     with pytest.raises(RuntimeError, match=r"time_compression 4.0 \(now 8.0\)"):
+        run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
+    (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0}))  # started step-paced
+    with pytest.raises(RuntimeError, match=r"catch_up_s 0.0 \(now 1.0\)"):
         run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
     assert json.loads((folder / "budget.json").read_text())["env_steps"] == 27_000, "the budget was rewritten"
 

@@ -203,7 +203,8 @@ def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_d
     cfg = SuccessBenchConfig(out_dir=tmp_path, prior_dir=prior, budget_steps=200, eval_episodes=1)
     cell = run_cell(cfg, "centrifuge_tube_load", "rl-cp", 0, progress=False)
     assert cell["env_steps"] >= 200 and cell["eval_episodes"] == 1 and cell["episodes"] >= 1
-    assert cell["budget"]["env_steps"] == 200 and cell["time_compression"] == 8.0
+    assert cell["budget"]["env_steps"] == 200 and cell["time_compression"] == 8.0 and cell["catch_up_s"] == 1.0
+    assert json.loads((tmp_path / "runs/centrifuge_tube_load/rl-cp/s0/run.json").read_text())["catch_up_s"] == 1.0
     assert cell["task_version"] == sim.TASKS["centrifuge_tube_load"].version
     # The sitting's wall time covers training and evaluation; a fresh cell is not a resumed one.
     assert cell["sitting"]["wall_s"] >= cell["train_wall_s"] > 0 and cell["sitting"]["resumed"] is False
