@@ -4,7 +4,9 @@ The runtime's episode loop runs in its own thread (`graft-episodes`) and the lea
 learner thread, so web requests and the viser stream never wait on either. Everything the browser
 does to the robot goes through here: start, pause, resume, stop; take over, drive, hand back; mark
 the episode a success or a failure; reset it. A person's verdict is applied by the `LiveEnv` wrapper
-(it ends the episode at the next step and becomes its outcome) and appended to `verdicts.jsonl`.
+(it ends the episode at the next step and becomes its outcome) and appended to `verdicts.jsonl` once
+its fate is known: with the episode it judged, and `applied` false when the episode ended another way
+first (a reset, a stop).
 The learner checkpoint is written after every episode and at the end, so a console run exports and
 resumes like a `graft train` run.
 """
@@ -25,7 +27,7 @@ import numpy as np
 
 import sim
 from console.run_factory import Run, RunSpec, build_run
-from console.server.live_env import LiveEnv, LiveFrame, Verdict
+from console.server.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.server.teleop import Teleop
 from console.training import load_learner, save_learner
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
@@ -202,7 +204,12 @@ class RunManager:
         if cfg.max_episode_steps is not None:
             run.env.max_steps = cfg.max_episode_steps
         period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None
-        live = LiveEnv(run.env, period)
+        live = LiveEnv(
+            run.env,
+            period,
+            first_episode=run.runtime.episode_index,
+            on_verdict=lambda episode, verdict, applied: self._record_verdict(run, episode, verdict, applied),
+        )
         teleop = Teleop(run.channel, gripper_now=lambda: live.gripper_command, on_expired=self._lease_expired)
         run.runtime.env = live
         # A person before the simulated human, exactly as the factory orders the plain channel.
@@ -262,17 +269,24 @@ class RunManager:
         run, live, teleop = self._live_run()
         if teleop.owner not in (None, owner):
             raise RunError(f"{teleop.owner} is driving the robot; only they can judge this episode")
-        live.set_verdict(Verdict(bool(success), owner))
+        try:
+            episode = live.set_verdict(Verdict(bool(success), owner))
+        except EpisodeEnded as err:
+            raise RunError(str(err), 409) from err
+        return {"episode": episode, "success": bool(success), "by": owner}
+
+    def _record_verdict(self, run: Run, episode: int, verdict: Verdict, applied: bool) -> None:
+        """Called by the environment's thread once the verdict was applied, or dropped with its episode."""
         record = {
-            "episode": run.runtime.episode_index,
-            "success": bool(success),
-            "by": owner,
+            "episode": episode,
+            "success": verdict.success,
+            "by": verdict.owner,
+            "applied": applied,
             "wall_time": time.time(),
         }
         with (run.run_dir / "verdicts.jsonl").open("a") as f:
             f.write(json.dumps(record) + "\n")
         self._notify("verdict")
-        return record
 
     def reset_episode(self, owner: str) -> dict:
         run, live, teleop = self._live_run()

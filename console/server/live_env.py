@@ -6,6 +6,12 @@ themselves but read the latest `LiveFrame`, so a browser cannot stall or tear th
 A pause holds the runtime in `hold()`, which it calls before it chooses each step's action: so an
 action is never picked before a pause and executed after it (a person who takes over while paused
 drives the very next step). A reset requested while paused (`wake()`) or a verdict ends the hold.
+
+A verdict judges the running episode and is applied at its next step. Between an episode's last step and
+the next reset there is no episode to judge: a verdict then is refused (`EpisodeEnded`), rather than
+kept for an episode that has already ended or handed to the next one. A verdict accepted while the
+runtime ends the episode another way (a reset request, a stop) is dropped. Either way `on_verdict`
+learns its fate, with the index of the episode it judged.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,11 +69,23 @@ class Verdict:
     owner: str
 
 
+class EpisodeEnded(Exception):
+    """A verdict given when no episode is running (after an episode's last step, before the next reset)."""
+
+
+# on_verdict(episode index, verdict, applied): applied is False when the episode ended another way first.
+VerdictHook = Callable[[int, Verdict, bool], None]
+
+
 class LiveEnv:
     """Wraps a LabTask for the runtime: publishes frames, holds while paused, paces, applies verdicts."""
 
-    def __init__(self, env: Any, period_s: float | None) -> None:
+    def __init__(
+        self, env: Any, period_s: float | None, first_episode: int = 0, on_verdict: VerdictHook | None = None
+    ) -> None:
+        """`first_episode`: the runtime's index of the episode the first reset begins (a resumed run's)."""
         self.env, self.period_s = env, period_s
+        self.first_episode, self.on_verdict = first_episode, on_verdict
         self._lock = threading.Lock()
         self._frame: LiveFrame | None = None
         self._seq = 0
@@ -77,7 +96,7 @@ class LiveEnv:
         self._wake = threading.Event()
         self._last_gripper: float | None = None  # the gripper command of the last executed action
         self._verdict: Verdict | None = None
-        self.last_verdict: tuple[int, Verdict] | None = None  # (episode seq, verdict) of the last applied one
+        self._ended = True  # no episode to judge: before the first reset, and from an episode's last step on
         self.episodes = 0
         self._next_tick: float | None = None
         self._last_step_start: float | None = None
@@ -108,9 +127,19 @@ class LiveEnv:
         """End a pause's hold once, without resuming (the runtime has something to do: a reset)."""
         self._wake.set()
 
-    def set_verdict(self, verdict: Verdict) -> None:
+    @property
+    def episode(self) -> int:
+        """The runtime's index of the current (or, once ended, the last) episode."""
+        return self.first_episode + max(self.episodes - 1, 0)
+
+    def set_verdict(self, verdict: Verdict) -> int:
+        """Judge the running episode at its next step; returns its index. Raises EpisodeEnded when none runs."""
         with self._lock:
+            if self._ended:
+                which = f"episode {self.episode} has ended" if self.episodes else "no episode has started"
+                raise EpisodeEnded(f"{which}; judge the next episode once it is running")
             self._verdict = verdict
+            return self.episode
 
     @property
     def gripper_command(self) -> float:
@@ -131,10 +160,11 @@ class LiveEnv:
 
     # ----- the gymnasium API the runtime calls -------------------------------------------------------------
     def reset(self, **kwargs: Any) -> tuple[dict, dict]:
+        self._drop_pending_verdict()  # the runtime ended the episode before the verdict's step
         obs, info = self.env.reset(**kwargs)
         with self._lock:
-            self._verdict = None
-        self.episodes += 1
+            self.episodes += 1
+            self._ended = False
         self._last_step_start = None
         self._last_gripper = None
         self._publish(obs)
@@ -154,21 +184,35 @@ class LiveEnv:
         self._last_gripper = float(np.asarray(action, dtype=np.float64).reshape(-1)[6])
         with self._lock:
             verdict, self._verdict = self._verdict, None
+            # From the episode's last step on, a verdict has nothing to judge (one set now could not apply).
+            self._ended = verdict is not None or bool(terminated or truncated)
         if verdict is not None:
             # A person's verdict is the episode's outcome: success counts as the task's success signal.
             info = {**info, "success": verdict.success, "judged_by": verdict.owner}
             info["failure_mode"] = None if verdict.success else "judged failure"
             reward = 1.0 if verdict.success else float(reward)
             terminated, truncated = True, False
-            self.last_verdict = (self.episodes, verdict)
+            self._report(verdict, applied=True)
         self._publish(obs)
         self.step_log.append((time.monotonic(), self._seq))
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
+        self._drop_pending_verdict()  # the run stopped before the verdict's step
         self.env.close()
 
     # ----- internals ---------------------------------------------------------------------------------------
+    def _drop_pending_verdict(self) -> None:
+        with self._lock:
+            verdict, self._verdict = self._verdict, None
+            self._ended = True
+        if verdict is not None:
+            self._report(verdict, applied=False)
+
+    def _report(self, verdict: Verdict, applied: bool) -> None:
+        if self.on_verdict is not None:
+            self.on_verdict(self.episode, verdict, applied)
+
     def _hold_while_paused(self) -> None:
         if self._running.is_set():
             self._wake.clear()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -261,15 +262,17 @@ def test_mark_success_ends_the_episode_with_that_outcome(live):
     # stepped: the environment's reset drops a verdict given before it, as one meant for the episode that ended.
     started = manager.frame.episode  # the environment's count of resets
     wait_for(lambda: manager.frame.episode > started and manager.frame.episode_step >= 1, 30, 0.01)
-    episode = manager.status()["episode"]
     response = client.post("/api/control/mark", json={"success": True}, headers=ALICE)
     assert response.status_code == 200
+    episode = response.json()["episode"]  # the episode the verdict judges
     wait_for(lambda: manager.status()["episode"] > episode, 10)
     row = [r for r in manager.history() if r["episode"] == episode][0]
     assert row["success"] and row["autonomous_success"] and row["length"] < 25
     rows = client.get("/api/runs/live/episodes").json()["episodes"]
     row = [r for r in rows if r["name"] == f"episode_{episode:06d}"][0]
     assert row["success"] and row["judged_by"] == "alice"  # the Episodes page says who judged it
+    verdicts = [json.loads(line) for line in (manager.run.run_dir / "verdicts.jsonl").read_text().splitlines()]
+    assert {"episode": episode, "success": True, "by": "alice", "applied": True}.items() <= verdicts[-1].items()
 
 
 def test_a_reset_while_paused_takes_effect_and_the_run_stays_paused(live):

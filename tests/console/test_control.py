@@ -11,10 +11,10 @@ from fastapi import FastAPI, HTTPException
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
 
-from console.run_manager import ManagerConfig, RunManager
+from console.run_manager import ManagerConfig, RunError, RunManager
 from console.server.episodes import MaskShape
 from console.server.limits import BodySizeLimit
-from console.server.live_env import LiveEnv
+from console.server.live_env import EpisodeEnded, LiveEnv, Verdict
 from console.server.routes_masks import _check
 from console.server.schemas import FrameMasks
 from console.server.teleop import Teleop
@@ -68,17 +68,41 @@ class FakeRuntime:
         self.reset_requested.set()
 
 
-def live_manager(tmp_path) -> tuple[RunManager, LiveEnv, Teleop]:
+class TimedTask(FakeTask):
+    """A fake task whose episodes end (truncated) after `length` steps."""
+
+    def __init__(self, length: int) -> None:
+        super().__init__()
+        self.length = length
+
+    def step(self, action):
+        obs, reward, terminated, _, info = super().step(action)
+        return obs, reward, terminated, self.steps >= self.length, info
+
+
+def live_manager(tmp_path, task: FakeTask | None = None) -> tuple[RunManager, LiveEnv, Teleop]:
     """A manager in the running state over a fake task, as `_build` wires it."""
     manager = RunManager(ManagerConfig(runs_dir=tmp_path / "runs"))
-    live = LiveEnv(FakeTask(), None)
-    live.reset(seed=0)
-    teleop = Teleop(OverrideChannel(), gripper_now=lambda: live.gripper_command)
     prefix = SimpleNamespace(views=("side", "wrist"), image_size=32, patch_size=8)
     config = SimpleNamespace(model=SimpleNamespace(prefix=prefix))
-    manager.run = SimpleNamespace(runtime=FakeRuntime(), run_dir=tmp_path, config=config)
+    manager.run = run = SimpleNamespace(runtime=FakeRuntime(), run_dir=tmp_path, config=config)
+    live = LiveEnv(
+        task or FakeTask(),
+        None,
+        first_episode=run.runtime.episode_index,
+        on_verdict=lambda episode, verdict, applied: manager._record_verdict(run, episode, verdict, applied),
+    )
+    live.reset(seed=0)
+    teleop = Teleop(OverrideChannel(), gripper_now=lambda: live.gripper_command)
     manager.live, manager.teleop, manager.state = live, teleop, "running"
     return manager, live, teleop
+
+
+def verdict_lines(tmp_path) -> list[dict]:
+    import json
+
+    path = tmp_path / "verdicts.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
 def closed_grip(live: LiveEnv) -> None:
@@ -196,6 +220,62 @@ def test_live_frames_count_episodes():
     assert live.frame.episode == first
     live.reset(seed=1)
     assert live.frame.episode == first + 1
+
+
+# ----- 8b: a verdict judges the running episode, and its fate is recorded ----------------------------------
+STEP = np.zeros(7, np.float32)
+
+
+def test_a_verdict_ends_the_episode_at_its_next_step_and_is_recorded_as_applied(tmp_path):
+    manager, live, _ = live_manager(tmp_path, TimedTask(length=5))
+    live.step(STEP)
+    assert manager.mark("alice", True) == {"episode": 0, "success": True, "by": "alice"}
+    assert verdict_lines(tmp_path) == [], "written once its fate is known, not when given"
+    _, reward, terminated, truncated, info = live.step(STEP)
+    assert terminated and not truncated and reward == 1.0 and info["success"] and info["judged_by"] == "alice"
+    [line] = verdict_lines(tmp_path)
+    assert (line["episode"], line["success"], line["by"], line["applied"]) == (0, True, "alice", True)
+
+
+def test_a_verdict_after_the_episodes_last_step_is_refused_naming_that_episode(tmp_path):
+    manager, live, _ = live_manager(tmp_path, TimedTask(length=2))
+    live.step(STEP)
+    *_, truncated, _ = live.step(STEP)
+    assert truncated  # the episode has ended; the runtime has not reset yet
+    with pytest.raises(RunError, match="episode 0 has ended") as refused:
+        manager.mark("alice", True)
+    assert refused.value.status == 409
+    live.reset(seed=1)
+    assert manager.mark("alice", False)["episode"] == 1  # the next episode can be judged once it runs
+    *_, terminated, _, info = live.step(STEP)
+    assert terminated and info["failure_mode"] == "judged failure"
+    assert [(v["episode"], v["applied"]) for v in verdict_lines(tmp_path)] == [(1, True)]
+
+
+def test_a_verdict_whose_episode_the_runtime_ends_first_is_recorded_as_dropped(tmp_path):
+    manager, live, _ = live_manager(tmp_path, TimedTask(length=50))
+    live.step(STEP)
+    manager.mark("bob", True)
+    live.reset(seed=1)  # the runtime ended the episode another way (a reset request) before the next step
+    *_, terminated, truncated, info = live.step(STEP)
+    assert not (terminated or truncated) and "judged_by" not in info, "the next episode is not judged by it"
+    manager.mark("bob", False)
+    live.close()  # the run stops before the verdict's step
+    assert [(v["episode"], v["success"], v["applied"]) for v in verdict_lines(tmp_path)] == [
+        (0, True, False),
+        (1, False, False),
+    ]
+
+
+def test_no_episode_can_be_judged_before_the_first_reset_and_a_resumed_run_counts_from_its_own():
+    judged = []
+    live = LiveEnv(TimedTask(length=9), None, first_episode=7, on_verdict=lambda *a: judged.append(a))
+    with pytest.raises(EpisodeEnded, match="no episode has started"):
+        live.set_verdict(Verdict(True, "alice"))
+    live.reset(seed=0)
+    assert live.set_verdict(Verdict(True, "alice")) == 7
+    live.step(STEP)
+    assert judged == [(7, Verdict(True, "alice"), True)]
 
 
 # ----- 9: chunked uploads over the limit --------------------------------------------------------------------
