@@ -284,8 +284,11 @@ class RunManager:
             "applied": applied,
             "wall_time": time.time(),
         }
-        with (run.run_dir / "verdicts.jsonl").open("a") as f:
-            f.write(json.dumps(record) + "\n")
+        try:
+            with (run.run_dir / "verdicts.jsonl").open("a") as f:
+                f.write(json.dumps(record) + "\n")
+        except OSError:  # the episode's own log records the verdict (judged_by); the run goes on
+            traceback.print_exc()
         self._notify("verdict")
 
     def reset_episode(self, owner: str) -> dict:

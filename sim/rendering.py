@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import threading
 
 # Offscreen rendering needs a GL platform chosen before mujoco's renderer loads; EGL works headless.
@@ -27,7 +28,11 @@ def _release_thread_context() -> None:
     if os.environ.get("MUJOCO_GL", "").lower() == "egl":
         from mujoco import egl
 
-        egl.EGL.eglReleaseThread()
+        if egl.EGL_DISPLAY is not None:
+            # Desktop GL stays the thread's bound API (mujoco's contexts are desktop GL contexts).
+            api = egl.EGL
+            api.eglBindAPI(api.EGL_OPENGL_API)
+            api.eglMakeCurrent(egl.EGL_DISPLAY, api.EGL_NO_SURFACE, api.EGL_NO_SURFACE, api.EGL_NO_CONTEXT)
 
 
 class CameraRig:
@@ -87,6 +92,8 @@ class CameraRig:
             raise RuntimeError("this camera rig was closed; its environment makes a new one when it renders next")
 
     def __del__(self) -> None:
+        if sys.is_finalizing():  # a daemon thread killed at exit may hold the lock for good; the OS frees all
+            return
         if getattr(self, "_rgb", None) is not None or getattr(self, "_segmentation", None) is not None:
             self.close()
 

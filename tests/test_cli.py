@@ -42,11 +42,14 @@ def test_pretrain_refuses_the_lookahead_objective_without_keypoints(tmp_path):
     assert not (tmp_path / "run").exists()  # refused before any demonstration is recorded
 
 
-def test_train_refuses_a_negative_catch_up_and_a_resume_keeps_its_own_pacing(tmp_path):
+def test_train_refuses_a_bad_or_unheld_catch_up_and_a_resume_keeps_its_own_pacing(tmp_path):
     with pytest.raises(SystemExit, match="--catch-up-s must be 0 or more, got -1.0"):
         main(["train", "--budget-steps", "10", "--realtime-hz", "80", "--catch-up-s", "-1", "--run-dir", str(tmp_path)])
-    with pytest.raises(SystemExit, match="drop --catch-up-s"):
-        main(["train", "--resume", str(tmp_path), "--catch-up-s", "1"])
+    with pytest.raises(SystemExit, match="give --realtime-hz with it"):
+        main(["train", "--budget-steps", "10", "--catch-up-s", "1", "--run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="drop --realtime-hz, --catch-up-s"):
+        main(["train", "--resume", str(tmp_path), "--realtime-hz", "80", "--catch-up-s", "1"])
+    assert not any(tmp_path.iterdir()), "refused before the run folder was written"
 
 
 def test_bench_success_paces_by_catching_up_one_second_by_default():

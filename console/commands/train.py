@@ -115,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"graft train: --realtime-hz must be above 0, got {args.realtime_hz}")
     if args.catch_up_s < 0:
         raise SystemExit(f"graft train: --catch-up-s must be 0 or more, got {args.catch_up_s}")
+    if args.catch_up_s > 0 and args.realtime_hz is None:
+        raise SystemExit("graft train: --catch-up-s paces a held loop; give --realtime-hz with it")
     if args.resume is not None:
         given = [
             f"--{name.replace('_', '-')}" for name, default in RUN_DEFINING.items() if getattr(args, name) != default

@@ -198,8 +198,11 @@ class LiveEnv:
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
-        self._drop_pending_verdict()  # the run stopped before the verdict's step
-        self.env.close()
+        try:
+            self._drop_pending_verdict()  # the run stopped before the verdict's step
+        finally:
+            self.on_verdict = None  # it refers to the run, which refers to this environment
+            self.env.close()
 
     # ----- internals ---------------------------------------------------------------------------------------
     def _drop_pending_verdict(self) -> None:

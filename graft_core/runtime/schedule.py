@@ -4,8 +4,8 @@ The actor's steps are uneven: a step that replans samples a whole chunk and take
 the steps that execute the rest of the chunk take a fraction of one. Waiting a full period after
 every step (and restarting the schedule from a late step) loses each replan's overrun for good, so
 the loop runs well below its rate. With `catch_up_s` the steps after a late one run back to back
-until the loop is on schedule again, but only up to that much lost time: a longer stall (a pause in
-the console, a stop-the-world moment) restarts the schedule from now instead of racing through it.
+until the loop is on schedule again, but only up to that much lost time: of a longer stall (a pause,
+a stop-the-world moment) the loop makes up `catch_up_s` and forgets the rest, instead of racing through it.
 A real robot cannot make up time, so the console keeps 0 (every step at least a period after the last).
 """
 
@@ -29,11 +29,7 @@ class RateSchedule:
             raise ValueError(f"catch_up_s must be 0 or more, got {catch_up_s}")
         self.period, self.catch_up_s = 1.0 / hz, float(catch_up_s)
         self._clock, self._sleep = clock, sleep
-        self._next = clock()
-
-    def restart(self) -> None:
-        """The schedule starts over from now (an episode's reset)."""
-        self._next = self._clock()
+        self._next = clock()  # the schedule starts now: the runtime makes one per episode
 
     def wait(self) -> None:
         """Call after each step: sleeps until the next step is due (not at all when the loop is behind)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import threading
@@ -11,6 +12,7 @@ from pathlib import Path
 import pytest
 import uvicorn
 
+from console.run_manager import RunError
 from console.server.app import create_app
 from console.server.settings import ServerSettings
 from tests.console.helpers import tiny_manager, wait_for
@@ -60,7 +62,7 @@ class Console:
 
     def stop(self) -> None:
         # A run the browser started must not go on stepping beside the tests that follow.
-        if self.manager.state in ("starting", "running", "paused"):
+        with contextlib.suppress(RunError):  # it may have finished meanwhile
             self.manager.stop(wait=60)
         self.server.should_exit = True
         self.thread.join(60)

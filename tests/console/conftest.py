@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from fastapi.testclient import TestClient
 
-from console.run_manager import StartRequest
+from console.run_manager import RunError, StartRequest
 from console.server.app import create_app
 from console.server.settings import ServerSettings
 from tests.console.helpers import LOOPBACK, tiny_manager, wait_for, wait_running
@@ -23,9 +25,11 @@ def live(console_root):
     app = create_app(manager, ServerSettings(), with_viewer=False)
     with TestClient(app, base_url=LOOPBACK) as client:
         manager.start(StartRequest(budget_minutes=30, name="live"))
-        wait_running(manager)
-        wait_for(lambda: manager.status().get("episode", 0) >= 1, 60)
-        yield client, manager
-        # Tests after this package must not share the machine (or the GL lock) with a run still stepping.
-        if manager.state in ("starting", "running", "paused"):
-            manager.stop(wait=60)
+        try:
+            wait_running(manager)
+            wait_for(lambda: manager.status().get("episode", 0) >= 1, 60)
+            yield client, manager
+        finally:
+            # Tests after this package must not share the machine (or the GL lock) with a run still stepping.
+            with contextlib.suppress(RunError):  # it may have finished meanwhile
+                manager.stop(wait=60)

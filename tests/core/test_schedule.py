@@ -76,16 +76,6 @@ def test_a_stall_longer_than_the_allowance_is_not_raced_through():
     assert 9 <= back_to_back <= 12
 
 
-def test_restart_forgets_the_time_owed():
-    clock = FakeClock()
-    schedule = RateSchedule(HZ, 1.0, clock=clock, sleep=clock.sleep)
-    clock.now += 0.5  # owed: 40 periods
-    schedule.restart()
-    slept = clock.slept
-    schedule.wait()
-    assert clock.slept - slept == pytest.approx(PERIOD)
-
-
 @pytest.mark.parametrize(("hz", "catch_up_s"), [(0.0, 0.0), (-5.0, 0.0), (10.0, -1.0)])
 def test_bad_rates_and_allowances_are_refused(hz, catch_up_s):
     with pytest.raises(ValueError):
