@@ -43,6 +43,11 @@ class WindowBuffer:
     def __len__(self) -> int:
         return len(self._windows)
 
+    def windows(self) -> list[Window]:
+        """A snapshot of every window, in the order added (for checks and inspection; sampling never copies)."""
+        with self._lock:
+            return list(self._windows)
+
     @property
     def proposal_valid_count(self) -> int:
         return len(self._proposal_idx)

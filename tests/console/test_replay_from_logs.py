@@ -16,7 +16,7 @@ pytestmark = pytest.mark.slow
 def _rows(buffer: WindowBuffer) -> list[tuple]:
     return [
         (w.obs_key, w.next_obs_key, w.ret, w.bootstrap, w.has_intervention, w.proposal_key, w.actions.tobytes())
-        for w in buffer._windows
+        for w in buffer.windows()
     ]
 
 
