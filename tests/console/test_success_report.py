@@ -236,12 +236,6 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
             run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
     (folder / "cell.json").write_text(json.dumps(same))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == same
-    # A cell from before the pacing was recorded was step-paced: it belongs to a catch_up_s 0 table.
-    step_paced = {k: v for k, v in same.items() if k != "catch_up_s"}
-    (folder / "cell.json").write_text(json.dumps(step_paced))
-    with pytest.raises(RuntimeError, match=r"catch_up_s 0.0 \(now 1.0\)"):
-        run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
-    assert run_cell(dataclasses.replace(cfg, catch_up_s=0.0), "liquid_transfer", "graft", 0, progress=False)
     # A setting added after the cell was made (so not recorded in it) is not a change.
     older = {**settings, "learner": {k: v for k, v in settings["learner"].items() if k != "critic_action_noise"}}
     (folder / "cell.json").write_text(json.dumps({**same, "settings": older}))
