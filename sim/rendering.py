@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
+from collections.abc import Iterator
 
 # Offscreen rendering needs a GL platform chosen before mujoco's renderer loads; EGL works headless.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -35,6 +37,16 @@ def _release_thread_context() -> None:
             api.eglMakeCurrent(egl.EGL_DISPLAY, api.EGL_NO_SURFACE, api.EGL_NO_SURFACE, api.EGL_NO_CONTEXT)
 
 
+@contextlib.contextmanager
+def _gl_section() -> Iterator[None]:
+    """Hold GL_LOCK for a block of GL calls and leave this thread with no context bound afterwards."""
+    with GL_LOCK:
+        try:
+            yield
+        finally:
+            _release_thread_context()
+
+
 class CameraRig:
     """Renderers for both views (same size): one for RGB, one kept in segmentation mode, because switching
     a single renderer between the two modes costs about ten times a render."""
@@ -43,40 +55,31 @@ class CameraRig:
         self.model = model
         self.image_size = image_size
         self._segmentation: mujoco.Renderer | None = None
-        with GL_LOCK:
-            try:
-                self._rgb: mujoco.Renderer | None = mujoco.Renderer(model, image_size, image_size)
-            finally:
-                _release_thread_context()
+        with _gl_section():
+            self._rgb: mujoco.Renderer | None = mujoco.Renderer(model, image_size, image_size)
 
     def rgb(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """{"side": uint8 (H, W, 3), "wrist": uint8 (H, W, 3)}."""
         images = {}
-        with GL_LOCK:
+        with _gl_section():
             self._check_open()
-            try:
-                for view in VIEWS:
-                    self._rgb.update_scene(data, camera=view)
-                    images[view] = self._rgb.render()  # a fresh array each call: no copy needed
-            finally:
-                _release_thread_context()
+            for view in VIEWS:
+                self._rgb.update_scene(data, camera=view)
+                images[view] = self._rgb.render()  # a fresh array each call: no copy needed
         return images
 
     def geom_ids(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Per view, int32 (H, W) id of the geom seen at each pixel, -1 where no geom is seen."""
         ids = {}
-        with GL_LOCK:
+        with _gl_section():
             self._check_open()
-            try:
-                if self._segmentation is None:
-                    self._segmentation = mujoco.Renderer(self.model, self.image_size, self.image_size)
-                    self._segmentation.enable_segmentation_rendering()
-                for view in VIEWS:
-                    self._segmentation.update_scene(data, camera=view)
-                    seg = self._segmentation.render()  # (H, W, 2): object id, object type
-                    ids[view] = np.where(seg[..., 1] == GEOM_OBJECT, seg[..., 0], -1).astype(np.int32)
-            finally:
-                _release_thread_context()
+            if self._segmentation is None:
+                self._segmentation = mujoco.Renderer(self.model, self.image_size, self.image_size)
+                self._segmentation.enable_segmentation_rendering()
+            for view in VIEWS:
+                self._segmentation.update_scene(data, camera=view)
+                seg = self._segmentation.render()  # (H, W, 2): object id, object type
+                ids[view] = np.where(seg[..., 1] == GEOM_OBJECT, seg[..., 0], -1).astype(np.int32)
         return ids
 
     def close(self) -> None:
