@@ -84,7 +84,7 @@ class CameraRig:
 
     def close(self) -> None:
         """Free both renderers (idempotent); also run when the rig is collected, so that freeing holds the lock."""
-        with GL_LOCK:
+        with _gl_section():
             for renderer in (self._rgb, self._segmentation):
                 if renderer is not None:
                     renderer.close()
