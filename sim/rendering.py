@@ -84,7 +84,9 @@ class CameraRig:
 
     def close(self) -> None:
         """Free both renderers (idempotent); also run when the rig is collected, so that freeing holds the lock."""
-        with _gl_section():
+        # The lock alone, not _gl_section: the collector may run this inside another rig's GL section on this
+        # thread, and mujoco's close restores whatever context was current, where unbinding would not.
+        with GL_LOCK:
             for renderer in (self._rgb, self._segmentation):
                 if renderer is not None:
                     renderer.close()
