@@ -1,4 +1,7 @@
-"""MuJoCo lab tasks behind the gymnasium API: the task registry, `make`, and the scripted experts."""
+"""MuJoCo lab tasks behind the gymnasium API: the task registry, `make`, and the scripted experts.
+
+Importing the package registers every task with gymnasium as `graft/<name>-v<version>` (sim.registry).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sim.base_task import GeomPose, LabTask, TaskConfig, config_from_kwargs  # noqa: E402
 from sim.experts import make_expert  # noqa: E402
+from sim.registry import env_id, register_tasks  # noqa: E402
 from sim.tasks.centrifuge_tube_load import CentrifugeTubeLoad  # noqa: E402
 from sim.tasks.liquid_transfer import LiquidTransfer  # noqa: E402
 from sim.tasks.petri_dish_delid import PetriDishDelid  # noqa: E402
@@ -17,6 +21,7 @@ from sim.tasks.pipette_tip_attach import PipetteTipAttach  # noqa: E402
 TASKS: dict[str, type[LabTask]] = {
     task.name: task for task in (PetriDishDelid, CentrifugeTubeLoad, LiquidTransfer, PipetteTipAttach)
 }
+GYM_IDS: dict[str, str] = dict(zip(TASKS, register_tasks(TASKS), strict=True))  # task name -> gymnasium id
 
 
 def make(name: str, **config: object) -> LabTask:
@@ -26,4 +31,4 @@ def make(name: str, **config: object) -> LabTask:
     return TASKS[name](config_from_kwargs(**config))
 
 
-__all__ = ["TASKS", "GeomPose", "LabTask", "TaskConfig", "make", "make_expert"]
+__all__ = ["GYM_IDS", "TASKS", "GeomPose", "LabTask", "TaskConfig", "env_id", "make", "make_expert"]
