@@ -140,6 +140,7 @@ class CacheConfig:
     enabled: bool = True
     storage_dtype: Literal["bfloat16", "float16", "float32"] = "bfloat16"
     budget_mb: float = 2048.0  # memory budget; least recently used frames are evicted beyond it
+    frames: int | None = None  # capacity in frames when fewer than budget_mb holds (a run sizes it from its budget)
 
 
 @dataclass(frozen=True)

@@ -39,12 +39,15 @@ STORAGE_DTYPES: dict[str, torch.dtype] = {
 class PrefixKVCache:
     """LRU cache FrameKey -> prefix tensors, in slab tensors under a byte budget; thread-safe."""
 
-    def __init__(self, budget_bytes: int, storage_dtype: torch.dtype = torch.bfloat16) -> None:
+    def __init__(
+        self, budget_bytes: int, storage_dtype: torch.dtype = torch.bfloat16, max_frames: int | None = None
+    ) -> None:
         if budget_bytes <= 0:
             raise ValueError(f"budget_bytes must be positive, got {budget_bytes}")
         if not storage_dtype.is_floating_point:
             raise ValueError(f"storage_dtype must be a floating dtype, got {storage_dtype}")
         self.budget_bytes = int(budget_bytes)
+        self.max_frames = max_frames  # no more slots than this, whatever the budget would hold
         self.storage_dtype = storage_dtype
         self._lock = threading.Lock()
         self._slabs: dict[str, Tensor] | None = None  # field -> (capacity, *frame_shape)
@@ -58,7 +61,7 @@ class PrefixKVCache:
 
     @classmethod
     def from_config(cls, config: CacheConfig) -> PrefixKVCache:
-        return cls(int(config.budget_mb * 2**20), STORAGE_DTYPES[config.storage_dtype])
+        return cls(int(config.budget_mb * 2**20), STORAGE_DTYPES[config.storage_dtype], config.frames)
 
     def __len__(self) -> int:
         return len(self._slots)
@@ -172,6 +175,8 @@ class PrefixKVCache:
             x[0].numel() * torch.empty((), dtype=dtypes[name]).element_size() for name, x in tensors.items()
         )
         capacity = max(1, self.budget_bytes // max(per_frame, 1))
+        if self.max_frames is not None:
+            capacity = max(1, min(capacity, self.max_frames))
         self._slabs = {
             name: torch.empty((capacity, *x.shape[1:]), dtype=dtypes[name], device=x.device)
             for name, x in tensors.items()

@@ -107,4 +107,12 @@ class GraftPolicy(nn.Module):
             raise ValueError(
                 f"trainable weights do not match this policy: missing {missing[:5]}, unexpected {unexpected[:5]}"
             )
+        # Checked whole before any weight is copied, so a refused state leaves the policy as it was.
+        for name, value in state.items():
+            mine = own_state[name]
+            if value.shape != mine.shape:
+                shapes = f"{tuple(value.shape)}, expected {tuple(mine.shape)}"
+                raise ValueError(f"trainable weight {name} has shape {shapes}")
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise ValueError(f"trainable weight {name} holds non-finite values")
         self.load_state_dict(state, strict=False)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,15 +41,26 @@ class ChunkActor:
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.queue: collections.deque[np.ndarray] = collections.deque()
         self.policy_version = 0
+        self.refused: str | None = None  # why the last refused weight snapshot was refused
+        self.refused_version = -1
         self.last_chunk: ChunkInfo | None = None
         self.steps = 0
 
     def load_latest(self, publisher: WeightPublisher) -> bool:
-        """Load the newest published weights if there are any newer than ours."""
-        snapshot = publisher.latest(newer_than=self.policy_version)
+        """Load the newest published weights if there are any newer than ours. A snapshot that does not fit
+        the policy (other names or shapes, non-finite values) is refused: the actor keeps its weights, and
+        `refused` says why."""
+        snapshot = publisher.latest(newer_than=max(self.policy_version, self.refused_version))
         if snapshot is None:
             return False
-        self.policy.load_trainable_state_dict(snapshot.state)
+        try:
+            self.policy.load_trainable_state_dict(snapshot.state)
+        except (ValueError, RuntimeError) as err:
+            self.refused_version = snapshot.version
+            kept = self.policy_version
+            self.refused = f"weights of version {snapshot.version} refused, keeping version {kept}: {err}"
+            warnings.warn(self.refused, stacklevel=2)
+            return False
         self.policy_version = snapshot.version
         return True
 

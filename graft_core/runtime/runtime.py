@@ -1,4 +1,5 @@
-"""Actor and learner in one process, per Algorithm 1: episodes in the caller's thread, learning in another.
+"""The actor's side of Algorithm 1: episodes in the caller's thread; the learner behind a `LearnerLink`
+(its own process in runs, a thread in tests).
 
 At each episode start the actor loads the newest published weights; each step an intervener (a person
 through the console, or the simulated human) may override the policy's action, and those steps carry
@@ -26,6 +27,7 @@ from graft_core.episode_log import episode_log_path
 from graft_core.learner import Learner
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import Intervener
+from graft_core.runtime.learner_link import LearnerLink
 from graft_core.runtime.learner_thread import LearnerThread
 from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics
 from graft_core.runtime.recorder import EpisodeRecorder
@@ -35,7 +37,7 @@ from graft_core.runtime.schedule import RateSchedule
 @dataclass(frozen=True)
 class RuntimeConfig:
     updates_per_env_step: float | None = None  # headless pacing: the actor waits for the learner (None: free)
-    learner_threads: int = 1  # torch threads of the learner thread
+    learner_threads: int = 1  # torch threads of the learner (a Learner given to the runtime runs in a thread)
     actor_threads: int = 1  # torch threads of the actor (the caller's thread)
     realtime_hz: float | None = None  # hold the control loop to this rate (None: as fast as it steps)
     catch_up_s: float = 0.0  # lost time the loop may make up by stepping back to back (schedule.RateSchedule)
@@ -46,7 +48,7 @@ class AdaptationRuntime:
         self,
         env: Any,
         actor: ChunkActor,
-        learner: Learner,
+        learner: LearnerLink | Learner,
         run_dir: Path,
         cfg: RuntimeConfig = RuntimeConfig(),
         intervener: Intervener | None = None,
@@ -55,13 +57,14 @@ class AdaptationRuntime:
         env_steps: int = 0,
         wall_offset_s: float = 0.0,
     ) -> None:
+        if isinstance(learner, Learner):
+            learner = LearnerThread(learner, cfg.learner_threads, episodes=first_episode)
         self.env, self.actor, self.learner, self.cfg = env, actor, learner, cfg
         self.intervener, self.meta = intervener, meta or {}
         self.run_dir = Path(run_dir)
         self.log_dir = self.run_dir / "episodes"
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.metrics = RunMetrics(self.run_dir / "metrics.jsonl")
-        self.learner_thread = LearnerThread(learner, cfg.learner_threads)
         self.episode_index, self.env_steps = first_episode, env_steps
         self._start_time = time.monotonic() - wall_offset_s
         # (env steps, learner iteration) when pacing began; a resumed learner starts at its checkpoint's iteration.
@@ -71,13 +74,12 @@ class AdaptationRuntime:
 
     # ----- control -----------------------------------------------------------------------------------------
     def start(self) -> None:
-        if not self.learner_thread.is_alive():
-            self.learner_thread.start()
+        self.learner.start()
 
     def stop(self) -> None:
-        """End the run after the current step (the running episode is discarded, not logged)."""
+        """End the run after the current step (the running episode is discarded, not logged); `run` then
+        stops the learner, which writes its checkpoint."""
         self._stop.set()
-        self.learner_thread.stop()
 
     def request_reset(self) -> None:
         """End the current episode now (also while the environment holds a pause); it is kept as truncated.
@@ -91,7 +93,8 @@ class AdaptationRuntime:
 
     # ----- episodes ----------------------------------------------------------------------------------------
     def run(self, max_env_steps: int | None = None, max_seconds: float | None = None, on_episode=None) -> list[dict]:
-        """Run episodes until a budget is spent (checked at episode boundaries) or `stop()`."""
+        """Run episodes until a budget is spent (checked at episode boundaries) or `stop()`; the learner is
+        stopped at the end, its checkpoint written."""
         torch.set_num_threads(self.cfg.actor_threads)
         self.start()
         rows = []
@@ -108,9 +111,9 @@ class AdaptationRuntime:
                 if on_episode is not None:
                     on_episode(row)
         finally:
-            self.learner_thread.stop()
-        if self.learner_thread.error is not None:
-            raise RuntimeError("the learner thread failed") from self.learner_thread.error
+            self.learner.stop(save=True)
+        if self.learner.error is not None:
+            raise RuntimeError("the learner failed") from self.learner.error
         return rows
 
     def run_episode(self, seed: int) -> dict | None:
@@ -129,12 +132,12 @@ class AdaptationRuntime:
         schedule = None if self.cfg.realtime_hz is None else RateSchedule(self.cfg.realtime_hz, self.cfg.catch_up_s)
         judged_by = None
         while not (terminated or truncated):
-            if self._stop.is_set() or self.learner_thread.error is not None:
+            if self._stop.is_set() or self.learner.error is not None:
                 recorder.discard()
                 return None
             self._pace()
             self._hold()
-            if self._stop.is_set() or self.learner_thread.error is not None:
+            if self._stop.is_set() or self.learner.error is not None:
                 recorder.discard()
                 return None
             if self._reset_request.is_set():
@@ -163,7 +166,8 @@ class AdaptationRuntime:
         if judged_by is not None:
             episode_info["judged_by"] = judged_by
         record = recorder.finish(terminated, truncated, success, failure, episode_info)
-        self.learner.buffers.add_online_episode(record)
+        self.learner.add_episode(self.episode_index, record)
+        self.learner.checkpoint()  # written by the learner at its next iteration boundary: the loop never waits
         outcome = EpisodeOutcome(
             episode=self.episode_index,
             episode_id=episode_id,
@@ -179,7 +183,7 @@ class AdaptationRuntime:
             seed=seed,
         )
         self.episode_index += 1
-        return self.metrics.add_episode(outcome, self.learner_thread.stats())
+        return self.metrics.add_episode(outcome, self.learner.stats())
 
     def _hold(self) -> None:
         hold = getattr(self.env, "hold", None)
@@ -203,5 +207,5 @@ class AdaptationRuntime:
             self._pacing_origin = (self.env_steps, self.learner.iteration)
         start_steps, start_iteration = self._pacing_origin
         owed = start_iteration + ratio * (self.env_steps - start_steps)
-        while self.learner.iteration < owed and not self._stop.is_set() and self.learner_thread.is_alive():
+        while self.learner.iteration < owed and not self._stop.is_set() and self.learner.error is None:
             time.sleep(0.001)

@@ -56,14 +56,14 @@ def _runtime(tmp_path, with_human=True, ratio=1.0, handback_after=1):
 
 def test_short_run_learns_publishes_and_logs(tmp_path):
     runtime = _runtime(tmp_path)
-    demo_windows_before = runtime.learner.buffers.num_demo
+    demo_windows_before = runtime.learner.learner.buffers.num_demo
     initial = runtime.actor.policy.trainable_state_dict()
     rows = runtime.run(max_env_steps=60)
     assert runtime.learner.iteration > 0, "the learner never updated"
     assert max(r["policy_version"] for r in rows) > 0, "the actor never used published weights"
     # The actor's weights are the published snapshot it last loaded, not its own starting copy.
     used = runtime.actor.policy_version
-    assert used > 0 and used % runtime.learner.cfg.learner.publish_period == 0
+    assert used > 0 and used % runtime.learner.learner.cfg.learner.publish_period == 0
     actor_state = runtime.actor.policy.trainable_state_dict()
     assert any(not torch.equal(actor_state[k], initial[k]) for k in actor_state), (
         "the actor still runs its first weights"
@@ -83,16 +83,16 @@ def test_short_run_learns_publishes_and_logs(tmp_path):
     np.testing.assert_allclose([s["action"] for s in steps], records[0].actions, atol=1e-6)
     assert [s["intervention"] for s in steps] == records[0].interventions.tolist()
     # Exactly the windows with an h = 1 step entered the demo buffer beside the demonstrations' windows.
-    horizon = runtime.learner.buffers.config.horizon
+    horizon = runtime.learner.learner.buffers.config.horizon
     intervention_windows = sum(w.has_intervention for r in records for w in episode_windows(r, horizon))
     assert intervention_windows > 0
-    assert runtime.learner.buffers.num_demo == demo_windows_before + intervention_windows
+    assert runtime.learner.learner.buffers.num_demo == demo_windows_before + intervention_windows
     assert (tmp_path / "metrics.jsonl").read_text().count("\n") == len(rows)
 
 
 def test_pacing_counts_from_a_resumed_learners_iteration(tmp_path):
     runtime = _runtime(tmp_path, ratio=1.0)
-    runtime.learner.iteration = 40  # as if resumed from a checkpoint made at iteration 40
+    runtime.learner.learner.iteration = 40  # as if resumed from a checkpoint made at iteration 40
     runtime.run(max_env_steps=50)
     start_steps, start_iteration = runtime._pacing_origin
     assert start_iteration == 40

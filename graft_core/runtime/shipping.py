@@ -1,0 +1,57 @@
+"""Episodes and weights in a form that crosses a process boundary through shared memory, not pickled bytes.
+
+A finished episode's frames are stacked into one uint8 tensor per view ((T + 1, H, W, 3)) and its states
+into one float32 tensor; torch.multiprocessing queues hand tensors over as shared-memory segments, so
+shipping an episode costs a few segment handles however many frames it holds. Weight snapshots are
+tensors already and travel the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from graft_core.types import EpisodeRecord, ProposalMasks
+
+
+def pack_episode(record: EpisodeRecord) -> dict:
+    """An EpisodeRecord as tensors (shared memory once queued) plus its small fields."""
+    observations = record.observations
+    views = list(observations[0]["images"])
+    images = {v: torch.from_numpy(np.stack([o["images"][v] for o in observations])) for v in views}  # (T+1, H, W, 3)
+    states = torch.from_numpy(np.stack([np.asarray(o["state"], np.float32).reshape(-1) for o in observations]))
+    instructions = [str(o["instruction"]) for o in observations]
+    small = {
+        f.name: getattr(record, f.name)
+        for f in dataclasses.fields(record)
+        if f.name not in ("observations", "proposals")
+    }
+    return {
+        "images": {v: t.share_memory_() for v, t in images.items()},
+        "states": states.share_memory_(),
+        "instructions": instructions,
+        "proposals": {t: (m.masks, m.valid) for t, m in record.proposals.items()},
+        **small,
+    }
+
+
+def unpack_episode(packed: dict) -> EpisodeRecord:
+    """The EpisodeRecord `pack_episode` made; its frames are views of the shared tensors (no copy)."""
+    packed = dict(packed)
+    images = {v: t.numpy() for v, t in packed.pop("images").items()}
+    states = packed.pop("states").numpy()
+    instructions = packed.pop("instructions")
+    observations = [
+        {"images": {v: frames[t] for v, frames in images.items()}, "state": states[t], "instruction": instructions[t]}
+        for t in range(len(instructions))
+    ]
+    proposals = {int(t): ProposalMasks(masks=m, valid=v) for t, (m, v) in packed.pop("proposals").items()}
+    return EpisodeRecord(observations=observations, proposals=proposals, **packed)
+
+
+def shared_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Detached copies of a weight state in shared memory, so a queue hands them over without pickling."""
+    return {k: v.detach().clone().share_memory_() for k, v in state.items()}
