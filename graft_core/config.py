@@ -94,6 +94,10 @@ class CriticConfig:
     hidden: int = 256
     num_critics: int = 2  # twin Q
     polyak_tau: float = 0.005  # target update rate
+    # Critics whose minimum makes the target, drawn at random for every critic update (RLPD / REDQ: an
+    # ensemble of 10 with the minimum over a random pair); 0 or >= num_critics: the minimum over every critic,
+    # eq. (critic_target).
+    target_subset: int = 0
 
 
 @dataclass(frozen=True)
@@ -133,6 +137,9 @@ class ReplayConfig:
     # from the recorded demonstrations alone, so a person's windows, which soon outnumber them, do not
     # crowd them out of L_BC.
     recorded_demo_share: float = 0.0
+    # Not the paper (0: none): every N-th online episode enters neither buffer; its windows are a held-out
+    # slice on which the learner measures how its critics rank windows (LearnerConfig.q_gate_period).
+    holdout_every: int = 0
 
 
 @dataclass(frozen=True)
@@ -172,11 +179,38 @@ class LearnerConfig:
     critic_lr: float = 3e-4
     grad_clip: float = 1.0
     publish_period: int = 20  # P: publish the trainable weights every P iterations
+    # Not the paper (0: none): the first N iterations update the critics alone (offline, on the
+    # demonstrations and the first online windows, as ConRFT's offline stage), the actor untouched.
+    critic_warmup: int = 0
+    # Not the paper: the critic target is max(y, G), G the window's Monte-Carlo return-to-go (Cal-QL's lower
+    # bound used on the target), so young critics reach the return's scale from the first updates.
+    target_mc_floor: bool = False
+    # Not the paper (0: uncapped, eq. actor_objective): per row, the Q term's pull on the chunk
+    # (lambda_q dQ/da) is scaled down to at most q_cap times the batch's mean BC pull (the norm of
+    # 2 lambda_bc (pi(s) - a) over the rows L_BC clones), so the critics can re-rank chunks within the
+    # policy's own error but never pull harder than imitation holds it.
+    q_cap: float = 0.0
+    # Not the paper (0: none): the actor's learning rate rises linearly from 0 over its first N updates
+    # (counted from the end of the critic warm-up), so a fresh Adam does not start at full-size steps.
+    actor_lr_warmup: int = 0
+    # Not the paper (0: no gate): every N iterations the critics' Q of the held-out windows
+    # (ReplayConfig.holdout_every; at most q_gate_windows of them, at least q_gate_min_windows and both
+    # classes) is compared with their Monte-Carlo return: Pearson correlation and the AUC of Q for the
+    # windows whose return is positive. The actor's Q term stays off until both reach their thresholds;
+    # once open the gate stays open.
+    q_gate_period: int = 0
+    q_gate_min_corr: float = 0.5
+    q_gate_min_auc: float = 0.75
+    q_gate_windows: int = 256
+    q_gate_min_windows: int = 64
 
 
 @dataclass(frozen=True)
 class RunConfig:
     method: str = "graft"
+    # The named set of learning settings the run was made with (graft_core/recipes.py): "paper" is the
+    # dataclasses' defaults, eq. (actor_objective) as written; `recipes.apply_recipe` gives another.
+    recipe: str = "paper"
     model: ModelConfig = field(default_factory=ModelConfig)
     grounding: GroundingConfig = field(default_factory=GroundingConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)

@@ -5,6 +5,14 @@ prefix source (the cache reuses them across iterations); two critic updates; a P
 one actor update (eq. actor_objective: 0.5 BC + 1 (-Q), the Q term after `q_warmup` iterations; the head's
 generative objective only if `lambda_gen` > 0); every G iterations an actor-only
 grounding update on proposal-valid demo windows; every P iterations a published weight snapshot.
+
+The settings that are not the paper's (graft_core/recipes.py names them as the `stable` recipe; each
+defaults to the paper's behaviour): the first `critic_warmup` iterations are the critic part alone (no
+actor or grounding update); the target may be floored at the window's Monte-Carlo return
+(`target_mc_floor`) and take its minimum over a random subset of a larger ensemble
+(`critic.target_subset`); the actor's Q term may be capped relative to the BC pull (`q_cap`), its learning
+rate ramped up (`actor_lr_warmup`), and the Q term held off until the critics rank held-out windows by
+their return (`q_gate_period`; metrics `critic/rank_corr`, `critic/rank_auc`, `actor/q_gate_open`).
 Dimension legend: B batch, C critics, H horizon, A action dim, d prefix width.
 """
 
@@ -27,11 +35,12 @@ from graft_core.prefix_cache import PrefixKVCache
 from graft_core.prefix_source import CachedPrefix, FreshPrefix, PrefixSource
 from graft_core.publisher import WeightPublisher
 from graft_core.replay.buffer import ReplayBuffers
-from graft_core.replay.sampler import sample_balanced, sample_proposal_demo
+from graft_core.replay.sampler import make_batch, sample_balanced, sample_proposal_demo
 from graft_core.types import PrefixOutput, WindowBatch
 
 CRITIC_INIT_SEED_OFFSET = 1  # the critics' initial weights and the head noise draw different streams
 CRITIC_JITTER_SEED_OFFSET = 2
+TARGET_SUBSET_SEED_OFFSET = 3
 
 
 @dataclass
@@ -75,6 +84,24 @@ def with_centred_grad(actions: Tensor) -> Tensor:
     """actions (B, H, A) with the same values; the gradient flowing back is centred over the batch, so
     sum_b dL/da_b = 0: only the state-to-state differences of the critics' action gradient remain."""
     return _CentreBatchGradient.apply(actions)
+
+
+def pearson(x: Tensor, y: Tensor) -> float:
+    """Pearson correlation of two (N,) tensors; NaN where either is constant."""
+    x, y = x.double() - x.double().mean(), y.double() - y.double().mean()
+    denom = float(x.norm() * y.norm())
+    return float((x * y).sum()) / denom if denom > 0 else float("nan")
+
+
+def auc(scores: Tensor, positive: Tensor) -> float:
+    """Area under the ROC curve of `scores` (N,) for the boolean labels `positive` (N,): the probability that
+    a positive scores above a negative (ties count half); NaN unless both classes are present."""
+    pos, neg = scores[positive].double(), scores[~positive].double()
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    above = (pos[:, None] > neg[None, :]).double().mean()
+    ties = (pos[:, None] == neg[None, :]).double().mean()
+    return float(above + 0.5 * ties)
 
 
 def make_prefix_source(
@@ -121,7 +148,10 @@ class Learner:
         # The critics' input jitter has its own stream, so turning it on leaves the head's noise as it was.
         self.critic_jitter = torch.Generator(device=device).manual_seed(cfg.seed + CRITIC_JITTER_SEED_OFFSET)
         self.sampling = np.random.default_rng(cfg.seed)  # replay draws
+        # The target's random critic subset has its own stream, so the paper's draws are as they were.
+        self.target_pick = torch.Generator().manual_seed(cfg.seed + TARGET_SUBSET_SEED_OFFSET)
         self.iteration = 0
+        self.q_gate_open = lcfg.q_gate_period <= 0  # no gate: the Q term follows `q_warmup` alone
         # Published version = iteration + offset. A resumed run raises the offset so that no version a
         # logged episode already used names other weights (see `version_above`).
         self.version_offset = 0
@@ -147,12 +177,21 @@ class Learner:
     def _step(self) -> LearnerStats:
         start = time.perf_counter()
         cfg = self.cfg
+        lcfg = cfg.learner
         self.policy.train()
         batch, prefix_s, state_s, metrics = self._critic_phase()
-        for _ in range(cfg.learner.actor_updates):
-            metrics.update(self.actor_update(batch, prefix_s, state_s))
+        if lcfg.q_gate_period > 0:
+            if self.iteration % lcfg.q_gate_period == 0:
+                metrics.update(self.update_gate())
+            metrics["actor/q_gate_open"] = float(self.q_gate_open)
+        warming = self.iteration < lcfg.critic_warmup  # the critic warm-up: the actor is left as it is
+        if lcfg.critic_warmup > 0:
+            metrics["learner/critic_warmup"] = float(warming)
+        if not warming:
+            for _ in range(lcfg.actor_updates):
+                metrics.update(self.actor_update(batch, prefix_s, state_s))
         self.iteration += 1
-        if self.grounding_on and self.iteration % cfg.grounding.period == 0:
+        if not warming and self.grounding_on and self.iteration % cfg.grounding.period == 0:
             metrics.update(self.grounding_update())
         if self.iteration % cfg.learner.publish_period == 0:
             self.publish()
@@ -217,10 +256,17 @@ class Learner:
             next_q = self.critic_target(
                 self.critic_obs(prefix_next), self._critic_state(state_next), next_actions
             )  # (C, B)
+            next_q = self._target_subset(next_q)
             target = losses.critic_target(batch.returns, batch.bootstrap, next_q, self.cfg.replay.gamma)  # (B,)
+            floor_info = {}
+            if self.cfg.learner.target_mc_floor:
+                if batch.mc_returns is None:
+                    raise ValueError("learner.target_mc_floor needs batches that carry mc_returns")
+                target, floor_info = losses.mc_floor_target(target, batch.mc_returns.to(target.device))
         critic_state = self._critic_state(state_s)
         q = self.critic(self.critic_obs(prefix_s), critic_state, self._critic_actions(batch.actions))  # (C, B)
         loss, info = losses.critic_loss(q, target)
+        info.update(floor_info)
         if self.cfg.learner.conservative_alpha > 0:
             q_samples = self._q_off_data(prefix_s, state_s, critic_state)  # (C, B, M)
             penalty, penalty_info = losses.conservative_penalty(q, q_samples)
@@ -231,6 +277,46 @@ class Learner:
         torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.learner.grad_clip)
         self.critic_opt.step()
         return info
+
+    def _target_subset(self, next_q: Tensor) -> Tensor:
+        """next_q (C, B) -> the rows whose minimum makes the target: all of them (eq. critic_target), or with
+        `critic.target_subset` k < C, k critics drawn without replacement for this update (RLPD)."""
+        k = self.cfg.model.critic.target_subset
+        if k <= 0 or k >= next_q.shape[0]:
+            return next_q
+        pick = torch.randperm(next_q.shape[0], generator=self.target_pick)[:k].to(next_q.device)
+        return next_q.index_select(0, pick)
+
+    def rank_figures(self) -> tuple[float, float, int]:
+        """How the critics rank the held-out windows: (Pearson correlation of Q with the Monte-Carlo return,
+        AUC of Q for the windows whose return is positive, number of windows used). At most
+        `q_gate_windows`, evenly spaced over the held-out slice; NaN figures below `q_gate_min_windows`
+        windows or (AUC) without both classes. Q is the critics' mean at the window's own chunk."""
+        lcfg = self.cfg.learner
+        windows = self.buffers.heldout.windows()
+        if len(windows) < max(lcfg.q_gate_min_windows, 2):
+            return float("nan"), float("nan"), len(windows)
+        idx = np.unique(np.linspace(0, len(windows) - 1, min(lcfg.q_gate_windows, len(windows))).round().astype(int))
+        chosen = [windows[i] for i in idx]
+        batch = make_batch(self.buffers, chosen, [False] * len(chosen))
+        with torch.no_grad():
+            prefix = self.prefix_source.get(batch.obs_keys)
+            q = self.q_value(prefix, self._states(batch.obs_keys), batch.actions.to(self.device)).float().cpu()
+        mc = batch.mc_returns
+        return pearson(q, mc), auc(q, mc > 0), len(chosen)
+
+    def update_gate(self) -> dict[str, float]:
+        """Measure the critics' ranking (`rank_figures`) and open the Q term's gate once both figures reach
+        their thresholds; an open gate stays open (and is not measured again). A figure that cannot be
+        measured yet (too few held-out windows, one class only) is left out of the metrics."""
+        if self.q_gate_open:
+            return {}
+        corr, area, n = self.rank_figures()
+        lcfg = self.cfg.learner
+        if corr >= lcfg.q_gate_min_corr and area >= lcfg.q_gate_min_auc:  # False for NaN
+            self.q_gate_open = True
+        figures = {"critic/rank_corr": corr, "critic/rank_auc": area}
+        return {"critic/rank_windows": float(n), **{k: v for k, v in figures.items() if np.isfinite(v)}}
 
     def _q_off_data(self, prefix_s: PrefixOutput, state_s: Tensor, critic_state: Tensor) -> Tensor:
         """The critics at chunks other than the replay's for the same states: `conservative_samples`
@@ -256,21 +342,73 @@ class Learner:
         if lcfg.lambda_gen > 0:  # not in eq. (actor_objective): an extra expert pass only when asked for
             tokens = None if anchors is None else anchors.tokens
             gen_loss, gen_info = self.policy.head.generative_loss(prefix_s, state_s, tokens, batch.actions, self.noise)
+        lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup and self.q_gate_open else 0.0
+        bc_rows = self._bc_rows(batch)
+        surrogate, cap_info = None, {}
+        if lcfg.q_cap > 0:
+            q_pi, surrogate, cap_info = self._capped_q_term(batch, prefix_s, state_s, out, lambda_q, bc_rows)
+        else:
+            q_pi = self._q_at(prefix_s, state_s, out.actions)  # (C, B)
+        loss, info = losses.actor_loss(
+            out.raw_actions,
+            batch.actions,
+            q_pi,
+            lcfg.lambda_bc,
+            lambda_q,
+            gen_loss,
+            lcfg.lambda_gen,
+            bc_rows,
+            q_surrogate=surrogate,
+        )
+        lr_info = self._set_actor_lr()
+        self._actor_step(loss)
+        extra = {"actor/q_weight": lambda_q} if lcfg.q_gate_period > 0 or lcfg.q_cap > 0 else {}
+        return {**info, **gen_info, **cap_info, **lr_info, **extra}
+
+    def _q_at(self, prefix_s: PrefixOutput, state_s: Tensor, actions: Tensor) -> Tensor:
+        """The critics (C, B) at the actor's chunks, the gradient reaching the chunk only (as the settings
+        allow: not through the rotations, centred over the batch)."""
+        lcfg = self.cfg.learner
         self.critic.requires_grad_(False)  # Q(s, pi(s)) trains the actor only
-        q_actions = out.actions if lcfg.q_through_rotation else without_rotation_grad(out.actions)
+        q_actions = actions if lcfg.q_through_rotation else without_rotation_grad(actions)
         if lcfg.q_centred_gradient:
             q_actions = with_centred_grad(q_actions)
         q_pi = self.critic(
             self.critic_obs(prefix_s), self._critic_state(state_s), self._critic_actions(q_actions)
         )  # (C, B)
         self.critic.requires_grad_(True)
-        lambda_q = lcfg.lambda_q if self.iteration >= lcfg.q_warmup else 0.0
-        bc_rows = self._bc_rows(batch)
-        loss, info = losses.actor_loss(
-            out.raw_actions, batch.actions, q_pi, lcfg.lambda_bc, lambda_q, gen_loss, lcfg.lambda_gen, bc_rows
-        )
-        self._actor_step(loss)
-        return {**info, **gen_info}
+        return q_pi
+
+    def _capped_q_term(
+        self, batch: WindowBatch, prefix_s: PrefixOutput, state_s: Tensor, out, lambda_q: float, bc_rows
+    ) -> tuple[Tensor, Tensor, dict[str, float]]:
+        """`q_cap`: the critics at pi(s) (C, B), detached, and the Q term as a surrogate whose action gradient is
+        lambda_q dQ/da capped per row at q_cap times the batch's mean BC pull (losses.capped_q_pull)."""
+        leaf = out.actions.detach().requires_grad_(True)
+        with torch.enable_grad():
+            q_pi = self._q_at(prefix_s, state_s, leaf)
+            (q_grad,) = torch.autograd.grad(q_pi.mean(dim=0).sum(), leaf)  # (B, H, A) per-state dQ/da
+        target = batch.actions.to(out.raw_actions.device)
+        pulls = losses.bc_pull(out.raw_actions, target, self.cfg.learner.lambda_bc)
+        if bc_rows is not None:
+            pulls = pulls[bc_rows]
+        if lambda_q == 0.0:
+            pull, info = torch.zeros_like(q_grad), {}
+        else:
+            pull, info = losses.capped_q_pull(q_grad, pulls, lambda_q, self.cfg.learner.q_cap)
+        return q_pi.detach(), losses.pull_surrogate(out.actions, pull), info
+
+    def _set_actor_lr(self) -> dict[str, float]:
+        """With `actor_lr_warmup` N: the actor's learning rate for this update, rising linearly from 0 to
+        `actor_lr` over the first N actor updates after the critic warm-up. Untouched otherwise."""
+        lcfg = self.cfg.learner
+        if lcfg.actor_lr_warmup <= 0:
+            return {}
+        done = self.iteration - lcfg.critic_warmup + 1
+        lr = lcfg.actor_lr * min(1.0, max(done, 0) / lcfg.actor_lr_warmup)
+        for group in self.actor_opt.param_groups:
+            group["lr"] = lr
+        return {"actor/lr": lr}
 
     def _bc_rows(self, batch: WindowBatch) -> Tensor | None:
         """Rows L_BC clones: every row (eq. actor_objective), or with bc_source "demo" only the demonstration
@@ -341,6 +479,8 @@ class Learner:
                 "noise_rng": self.noise.get_state(),
                 "critic_jitter_rng": self.critic_jitter.get_state(),
                 "sampling_rng": self.sampling.bit_generator.state,
+                "target_pick_rng": self.target_pick.get_state(),
+                "q_gate_open": self.q_gate_open,
             }
         )
 
@@ -360,3 +500,6 @@ class Learner:
         self.sampling.bit_generator.state = state["sampling_rng"]
         self.iteration = int(state["iteration"])
         self.version_offset = int(state.get("version_offset", 0))  # 0 in checkpoints from before it
+        if "target_pick_rng" in state:  # checkpoints from before the random target subset
+            self.target_pick.set_state(state["target_pick_rng"])
+        self.q_gate_open = bool(state.get("q_gate_open", self.cfg.learner.q_gate_period <= 0))

@@ -215,6 +215,15 @@ def critic_target(rewards: Tensor, bootstrap: Tensor, next_q: Tensor, gamma: flo
     return (rewards + discounted).detach()
 
 
+def mc_floor_target(target: Tensor, mc_returns: Tensor) -> tuple[Tensor, dict[str, float]]:
+    """max(y, G) per row (not the paper; Cal-QL's Monte-Carlo lower bound applied to the target): target y (B,)
+    and the windows' discounted Monte-Carlo return-to-go G (B,) -> (B,), detached. With sparse non-negative
+    rewards G is what the behaviour that made the window actually earned, so a target below it is known
+    to be too low; young critics reach the return's scale from the data instead of by bootstrapping."""
+    floored = torch.maximum(target.detach(), mc_returns.detach().to(target.dtype))
+    return floored, {"critic/mc_floor_share": float((mc_returns > target).float().mean())}
+
+
 def critic_loss(q_pred: Tensor, target: Tensor) -> tuple[Tensor, dict[str, float]]:
     """Eq. (critic_objective) for every critic: sum_c mean_B (Q_c(s, a) - y)^2.
 
@@ -258,6 +267,7 @@ def actor_loss(
     generative_loss: Tensor | None = None,
     lambda_gen: float = 1.0,
     bc_rows: Tensor | None = None,
+    q_surrogate: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """Eq. (actor_objective): lambda_bc * L_BC + lambda_q * L_Q (+ lambda_gen * the head's objective).
 
@@ -268,7 +278,9 @@ def actor_loss(
     and the mean sends gradient through every critic (the SERL / HIL-SERL learner ConRFT builds on
     does the same; cleanrl's SAC takes the min). generative_loss, a scalar, is the head's own
     objective (consistency or flow matching), added with weight lambda_gen. bc_rows (B,) bool, if given,
-    keeps L_BC to those rows (the mean over them); L_Q still covers every row.
+    keeps L_BC to those rows (the mean over them); L_Q still covers every row. q_surrogate, a scalar, if
+    given replaces lambda_q * L_Q in the loss (a capped Q term, `pull_surrogate`; q_values are then only
+    logged).
     """
     per_row = (pred_actions - target_actions.detach()).pow(2).flatten(1).sum(dim=1)  # (B,)
     if bc_rows is not None:
@@ -278,13 +290,48 @@ def actor_loss(
     bc = per_row.mean()
     q = q_values.mean(dim=0) if q_values.dim() == 2 else q_values  # (B,)
     q_term = -q.mean()
-    loss = lambda_bc * bc + lambda_q * q_term
+    loss = lambda_bc * bc + (lambda_q * q_term if q_surrogate is None else q_surrogate)
     info = {"actor/bc": float(bc.detach()), "actor/q": float(q.detach().mean())}
     if generative_loss is not None:
         loss = loss + lambda_gen * generative_loss
         info["actor/gen"] = float(generative_loss.detach())
     info["actor/loss"] = float(loss.detach())
     return loss, info
+
+
+def bc_pull(pred_actions: Tensor, target_actions: Tensor, lambda_bc: float) -> Tensor:
+    """Per state, the gradient of lambda_bc ||a - pi(s)||^2 on the chunk: 2 lambda_bc (pi(s) - a), (B, H, A),
+    detached. Its norm is how hard imitation holds the chunk at the data."""
+    return (2.0 * lambda_bc * (pred_actions - target_actions)).detach()
+
+
+def capped_q_pull(q_grad: Tensor, bc_pulls: Tensor, lambda_q: float, cap: float) -> tuple[Tensor, dict[str, float]]:
+    """The Q term's per-state pull on the chunk, capped relative to imitation's (not the paper).
+
+    q_grad (B, H, A): dQ/da at pi(s) per state (of the critics' mean); bc_pulls (N, H, A): `bc_pull` of
+    the rows L_BC clones. Each row's pull lambda_q dQ/da is scaled down (never up) to norm at most
+    cap * mean_N ||bc_pull||, so however large the critics' action gradient, no chunk is pulled harder
+    than `cap` times what holds the batch at its data. Returns the capped pull (B, H, A), detached, and
+    info: the mean uncapped pull, the reference, the mean scale applied.
+    """
+    if cap <= 0:
+        raise ValueError(f"capped_q_pull needs cap > 0, got {cap}")
+    pull = (lambda_q * q_grad).detach()
+    norms = pull.flatten(1).norm(dim=1)  # (B,)
+    reference = bc_pulls.flatten(1).norm(dim=1).mean()  # ()
+    scale = (cap * reference / norms.clamp_min(1e-12)).clamp(max=1.0)  # (B,)
+    info = {
+        "actor/q_pull": float(norms.mean()),
+        "actor/bc_pull": float(reference),
+        "actor/q_scale": float(scale.mean()),
+    }
+    return pull * scale[:, None, None], info
+
+
+def pull_surrogate(actions: Tensor, pull: Tensor) -> Tensor:
+    """A scalar whose gradient on each chunk row b of `actions` (B, H, A) is -pull_b / B: the Q term
+    -mean_b Q(s_b, pi(s_b)) with its action gradient replaced by `pull` (e.g. `capped_q_pull`)."""
+    return -(pull.detach() * actions).flatten(1).sum(dim=1).mean()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -123,6 +123,7 @@ class Window:
     bootstrap: float  # m_j: 1 if s_{j+H} may be bootstrapped from, else 0
     has_intervention: bool  # any h_t = 1 inside the window
     proposal_key: FrameKey | None  # frame whose proposal masks supervise s_j (None: no valid proposal)
+    mc_return: float = 0.0  # G_j: discounted Monte-Carlo return-to-go from s_j, gamma once per window
 
 
 @dataclass
@@ -137,6 +138,7 @@ class WindowBatch:
     from_demo: Tensor  # (B,) bool: drawn from the demo buffer
     masks: Tensor  # (B, V, K, P) float32 proposal masks of s (zeros where none)
     mask_valid: Tensor  # (B, V, K) bool
+    mc_returns: Tensor | None = None  # (B,) float32 Monte-Carlo return-to-go G of each window
 
     def __len__(self) -> int:
         return len(self.obs_keys)
@@ -147,5 +149,8 @@ class WindowBatch:
         kwargs = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            kwargs[f.name] = [value[i] for i in idx] if isinstance(value, list) else value[index]
+            if value is None:
+                kwargs[f.name] = None
+            else:
+                kwargs[f.name] = [value[i] for i in idx] if isinstance(value, list) else value[index]
         return WindowBatch(**kwargs)

@@ -2,8 +2,11 @@
 
 Routing follows Algorithm 1: every valid window of an online episode enters online replay and the
 windows that cross a human correction also enter the demonstration buffer; every window of a
-recorded demonstration enters the demonstration buffer. An actor thread adds episodes while the
-learner thread samples, so each buffer holds a lock only for list appends and index draws.
+recorded demonstration enters the demonstration buffer. With `ReplayConfig.holdout_every` N > 0 (not the
+paper) every N-th online episode enters neither: its windows form a held-out slice that training never
+samples, on which the learner checks whether its critics rank windows by their return. An actor thread
+adds episodes while the learner thread samples, so each buffer holds a lock only for list appends and
+index draws.
 """
 
 from __future__ import annotations
@@ -113,6 +116,9 @@ class ReplayBuffers:
         self.frames = FrameStore()
         self.online = WindowBuffer()
         self.demo = WindowBuffer()
+        self.heldout = WindowBuffer()  # every `holdout_every`-th online episode's windows, never sampled
+        self._online_episodes = 0
+        self._count_lock = threading.Lock()
 
     @classmethod
     def from_run_config(cls, run: RunConfig) -> ReplayBuffers:
@@ -125,7 +131,8 @@ class ReplayBuffers:
         )
 
     def _windows(self, episode: EpisodeRecord) -> list[Window]:
-        return episode_windows(episode, self.config.horizon, self.config.takeover_ends_attempt)
+        cfg = self.config
+        return episode_windows(episode, cfg.horizon, cfg.takeover_ends_attempt, cfg.gamma)
 
     def add_demonstration(self, episode: EpisodeRecord) -> int:
         """Every window of a recorded demonstration goes to the demo buffer; returns their number."""
@@ -135,10 +142,19 @@ class ReplayBuffers:
         return len(windows)
 
     def add_online_episode(self, episode: EpisodeRecord) -> int:
-        """All valid windows go online, the intervention windows also to demo; returns the number."""
+        """All valid windows go online, the intervention windows also to demo; returns the number. A held-out
+        episode (see the module docstring) goes to the held-out slice alone."""
         if episode.is_demonstration:
             raise ValueError(f"episode {episode.episode_id!r} is a demonstration: use add_demonstration")
         windows = self._windows(episode)
+        every = self.config.holdout_every
+        with self._count_lock:
+            index = self._online_episodes
+            self._online_episodes += 1
+        if every > 0 and index % every == every - 1:
+            self.frames.add_episode(episode)
+            self.heldout.add(windows)
+            return len(windows)
         demo_windows = [w for w in windows if self._is_demo_window(w, episode)]  # before any buffer changes
         self.frames.add_episode(episode)
         self.online.add(windows)
@@ -194,5 +210,6 @@ class ReplayBuffers:
             "online": self.num_online,
             "demo": self.num_demo,
             "proposal_valid_demo": self.proposal_valid_demo_count,
+            "heldout": len(self.heldout),
             "frames": len(self.frames),
         }

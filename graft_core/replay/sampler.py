@@ -56,6 +56,7 @@ def make_batch(buffers: ReplayBuffers, windows: list[Window], from_demo: list[bo
         actions=torch.from_numpy(np.stack([w.actions for w in windows]).astype(np.float32, copy=False)),
         returns=torch.tensor([w.ret for w in windows], dtype=torch.float32),
         bootstrap=torch.tensor([w.bootstrap for w in windows], dtype=torch.float32),
+        mc_returns=torch.tensor([w.mc_return for w in windows], dtype=torch.float32),
         from_demo=torch.tensor(from_demo, dtype=torch.bool),
         masks=torch.from_numpy(masks),  # (B, V, K, P)
         mask_valid=torch.from_numpy(valid),  # (B, V, K)

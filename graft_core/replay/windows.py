@@ -28,12 +28,19 @@ j = 0 .. T-1 of an episode with T steps and T + 1 observations s_0 .. s_T.
   person then finishes earns the person's success through the bootstrap.
 - Frames are named (episode_id, t); `proposal_key` is (episode_id, j) where the episode carries
   valid proposal masks for step j, else None.
+- Monte-Carlo return-to-go (`mc_return`, not in the paper: the `stable` recipe's critic targets and its
+  ranking gate use it): G_j = R_j + gamma * m_j * G_{j'} with j' the window's end step (the start of the
+  window that follows it in the chunk-level MDP) and G = 0 past the attempt's end, so gamma applies once
+  per window as in the critic target. A window whose continuation would be dropped (past a time limit)
+  still gives its G as the sum of the rewards it reaches: a lower bound, the rewards being non-negative.
+  With `takeover_ends_attempt` a takeover ends the sum, so G measures the policy's autonomous success.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from graft_core.config import ReplayConfig
 from graft_core.types import EpisodeRecord, Window
 
 
@@ -67,11 +74,15 @@ def takeover_after(interventions: np.ndarray) -> np.ndarray:
     return nxt[:t_len]
 
 
-def episode_windows(episode: EpisodeRecord, horizon: int, takeover_ends_attempt: bool = False) -> list[Window]:
-    """All valid windows of `episode`, in step order (see the module docstring for the end rules)."""
+def episode_windows(
+    episode: EpisodeRecord, horizon: int, takeover_ends_attempt: bool = False, gamma: float | None = None
+) -> list[Window]:
+    """All valid windows of `episode`, in step order (see the module docstring for the end rules); `gamma`
+    (default ReplayConfig's) discounts the windows' Monte-Carlo returns, once per window."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     _check_episode(episode)
+    gamma = ReplayConfig().gamma if gamma is None else float(gamma)
 
     t_len = episode.length
     actions = np.asarray(episode.actions, dtype=np.float32)
@@ -84,17 +95,25 @@ def episode_windows(episode: EpisodeRecord, horizon: int, takeover_ends_attempt:
     interv_cum = np.concatenate([[0], np.cumsum(interventions, dtype=np.int64)])
 
     next_takeover = takeover_after(interventions) if takeover_ends_attempt else np.full(t_len, t_len)
-    windows: list[Window] = []
+    spans: list[tuple[int, bool, bool]] = []  # per start j: (end step, no bootstrap, kept)
     for j in range(t_len):
         takeover = int(next_takeover[j])
         if not interventions[j] and takeover < t_len and j + horizon >= takeover:
-            end, stop = takeover, True  # the policy's attempt ends where the person steps in
+            spans.append((takeover, True, True))  # the policy's attempt ends where the person steps in
         elif terminated and j + horizon >= t_len:
-            end, stop = t_len, True
+            spans.append((t_len, True, True))
         elif j + horizon <= t_len:
-            end, stop = j + horizon, False
+            spans.append((j + horizon, False, True))
         else:
-            continue  # runs past a time limit: no s_{j+H} to bootstrap from
+            spans.append((t_len, True, False))  # runs past a time limit: no s_{j+H} to bootstrap from
+    mc = np.zeros(t_len + 1, dtype=np.float64)  # G_j; G_T = 0: nothing follows the last step
+    for j in range(t_len - 1, -1, -1):
+        end, stop, _ = spans[j]
+        mc[j] = reward_cum[end] - reward_cum[j] + (0.0 if stop else gamma * mc[end])
+    windows: list[Window] = []
+    for j, (end, stop, kept) in enumerate(spans):
+        if not kept:
+            continue
         chunk = actions[j:end]
         if end - j < horizon:  # a terminal state inside the window: pad with the last action before it
             chunk = np.concatenate([chunk, np.repeat(actions[end - 1 : end], horizon - (end - j), axis=0)])
@@ -108,6 +127,7 @@ def episode_windows(episode: EpisodeRecord, horizon: int, takeover_ends_attempt:
                 bootstrap=0.0 if stop else 1.0,
                 has_intervention=bool(interv_cum[end] - interv_cum[j] > 0),
                 proposal_key=frame_key(eid, j) if proposal is not None and proposal.any_valid else None,
+                mc_return=float(mc[j]),
             )
         )
     return windows
