@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +23,9 @@ from graft_core.learner import Learner
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import FirstOf, OverrideChannel, SimulatedHuman
+from graft_core.runtime.learner_link import LearnerLink, restore_learner
+from graft_core.runtime.learner_process import LearnerProcess, LearnerStart
+from graft_core.runtime.learner_thread import LearnerThread
 from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics, read_metrics
 from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
 from graft_core.types import EpisodeRecord
@@ -51,6 +56,9 @@ class RunSpec:
     realtime_hz: float | None = None  # hold the control loop at this rate (the console's 10 Hz, the bench's sim speed)
     catch_up_s: float = 0.0  # lost time the loop may make up (the bench's sim clock); 0: each step a period apart
     learner_threads: int = 1
+    # "process": the learner in a child process (runs); "thread": in a thread of this one (tests, probes),
+    # where the control loop's Python starves it.
+    learner: str = "process"
     overrides: dict = field(default_factory=dict)  # run-config tweaks, e.g. {"replay": {"batch_size": 32}}
 
 
@@ -119,6 +127,45 @@ def replay_from_logs(spec: RunSpec, run_dir: Path, cfg: RunConfig, episodes: lis
     return buffers
 
 
+LEARNER_CHECKPOINT = "checkpoints/learner.pt"
+CACHE_MEMORY_SHARE = 0.4  # of the memory available when the learner starts, at most, for the prefix cache
+
+
+def expected_frames(spec: RunSpec, budget_steps: int | None, demo_frames: int) -> int | None:
+    """Replay frames a run will hold: its demonstrations' and one per env step plus one per episode
+    (the first observation), for which the cache keeps a slot so no frame's prefix runs twice."""
+    if budget_steps is None:
+        return None
+    return demo_frames + budget_steps + budget_steps // 20 + 64
+
+
+def sized_cache(cfg: RunConfig, frames: int | None) -> RunConfig:
+    """The run's prefix cache sized to hold `frames` when the machine's memory allows (else the LRU budget
+    evicts beyond what it does hold)."""
+    if frames is None or not cfg.cache.enabled:
+        return cfg
+    available_mb = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2**20
+    budget_mb = max(cfg.cache.budget_mb, CACHE_MEMORY_SHARE * available_mb)
+    return dataclasses.replace(cfg, cache=dataclasses.replace(cfg.cache, budget_mb=budget_mb, frames=frames))
+
+
+def build_learner(spec: RunSpec, run_dir: Path, budget_steps: int | None, start: LearnerStart) -> Learner:
+    """The run's learner as its process builds it: the prior's policy and replay rebuilt from the
+    demonstrations and the first `start.episodes` finished episode logs (the checkpoint is restored by
+    the caller)."""
+    run_dir = Path(run_dir)
+    policy = policy_from_prior(spec.prior_dir, spec.method)
+    cfg = dataclasses.replace(run_config_for(spec), model=policy.cfg)
+    episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
+    if errors:
+        raise RuntimeError("unreadable episode logs: " + "; ".join(str(e) for e in errors))
+    if len(episodes) < start.episodes:
+        raise RuntimeError(f"{run_dir} holds {len(episodes)} finished episodes; the learner was sent {start.episodes}")
+    buffers = replay_from_logs(spec, run_dir, cfg, episodes[: start.episodes])
+    cfg = sized_cache(cfg, expected_frames(spec, budget_steps, len(buffers.frames)))
+    return Learner(policy, buffers, cfg)
+
+
 PRIOR_FILE = "prior.json"  # the fingerprints of the prior a run started from
 
 
@@ -141,8 +188,12 @@ def check_prior(run_dir: Path, prior_dir: str | Path) -> None:
         )
 
 
-def build_run(spec: RunSpec, run_dir: Path) -> Run:
-    """Build (or, when run_dir already has episodes, resume) a run."""
+def build_run(spec: RunSpec, run_dir: Path, budget_steps: int | None = None) -> Run:
+    """Build (or, when run_dir already has episodes, resume) a run. Its learner goes on from the run's
+    checkpoint if there is one, and publishes above every policy version a logged episode used.
+    `budget_steps` sizes the learner's prefix cache."""
+    if spec.learner not in ("process", "thread"):
+        raise ValueError(f'learner must be "process" or "thread", got {spec.learner!r}')
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "run.json"
@@ -162,17 +213,17 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
     episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
     if errors:  # resuming past an unreadable log would lose that episode or count it twice
         raise RuntimeError("unreadable episode logs: " + "; ".join(str(e) for e in errors))
-    buffers = replay_from_logs(spec, run_dir, cfg, episodes)
-
-    learner = Learner(policy, buffers, cfg)
-    actor = ChunkActor(copy.deepcopy(policy), task_execute_steps(spec.task), seed=spec.seed)
+    rows = reconcile_metrics(run_dir / "metrics.jsonl", episodes)
+    logged_version = max((int(r["policy_version"]) for r in rows), default=0)
+    learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)  # before the
+    # actor takes `policy`: a thread's learner trains its own copy
+    actor = ChunkActor(policy, task_execute_steps(spec.task), seed=spec.seed)
     channel = OverrideChannel()
     human = None
     if spec.simulated_human:
         expert = sim.make_expert(env, noise=0.0, seed=spec.seed)
         human = SimulatedHuman(env.recoverable, expert.act)
     intervener = FirstOf(channel, human) if human is not None else channel
-    rows = reconcile_metrics(run_dir / "metrics.jsonl", episodes)
     runtime = AdaptationRuntime(
         env,
         actor,
@@ -188,6 +239,27 @@ def build_run(spec: RunSpec, run_dir: Path) -> Run:
     for row in rows[-10:]:
         runtime.metrics.window.append(_outcome(row))
     return Run(spec, run_dir, env, runtime, channel, human, cfg)
+
+
+def make_learner_link(
+    spec: RunSpec,
+    run_dir: Path,
+    cfg: RunConfig,
+    policy,
+    episodes: list[EpisodeRecord],
+    logged_version: int,
+    budget_steps: int | None,
+) -> LearnerLink:
+    """The run's learner: a supervised process (it builds its own replay from the logs), or a thread."""
+    checkpoint = run_dir / LEARNER_CHECKPOINT
+    if spec.learner == "process":
+        demonstrations(spec, run_dir, cfg.model.prefix.image_size, cfg.model.prefix.patch_size)  # recorded once, here
+        build = functools.partial(build_learner, spec, run_dir, budget_steps)
+        return LearnerProcess(build, checkpoint, len(episodes), spec.learner_threads, version_floor=logged_version)
+    buffers = replay_from_logs(spec, run_dir, cfg, episodes)
+    learner = Learner(copy.deepcopy(policy), buffers, sized_cache(cfg, expected_frames(spec, budget_steps, 0)))
+    restore_learner(learner, checkpoint, logged_version)
+    return LearnerThread(learner, spec.learner_threads, checkpoint, episodes=len(episodes))
 
 
 def reconcile_metrics(path: Path, episodes: list) -> list[dict]:

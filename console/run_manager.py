@@ -1,13 +1,14 @@
 """The console's one run manager: owns the running adaptation run, its threads and its environment.
 
-The runtime's episode loop runs in its own thread (`graft-episodes`) and the learner in the runtime's
-learner thread, so web requests and the viser stream never wait on either. Everything the browser
+The runtime's episode loop runs in its own thread (`graft-episodes`) and the learner in a child process
+the runtime supervises, so web requests and the viser stream never wait on either, and the loop's
+Python never starves the learner. Everything the browser
 does to the robot goes through here: start, pause, resume, stop; take over, drive, hand back; mark
 the episode a success or a failure; reset it. A person's verdict is applied by the `LiveEnv` wrapper
 (it ends the episode at the next step and becomes its outcome) and appended to `verdicts.jsonl` once
 its fate is known: with the episode it judged, and `applied` false when the episode ended another way
 first (a reset, a stop).
-The learner checkpoint is written after every episode and at the end, so a console run exports and
+The learner writes its checkpoint after every episode and when it stops, so a console run exports and
 resumes like a `graft train` run.
 """
 
@@ -29,7 +30,6 @@ import sim
 from console.run_factory import Run, RunSpec, build_run
 from console.server.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.server.teleop import Teleop
-from console.training import load_learner, save_learner
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 from graft_core.config import METHODS
 from graft_core.runtime.interventions import FirstOf
@@ -57,6 +57,7 @@ class ManagerConfig:
     realtime_hz: float = 10.0  # console mode: the control loop runs in real time
     max_episode_steps: int | None = None  # None: the task's default
     overrides: dict = field(default_factory=dict)  # run-config tweaks passed to RunSpec.overrides
+    learner: str = "process"  # RunSpec.learner: "thread" keeps it in this process (tests that look inside)
 
 
 @dataclass
@@ -127,7 +128,7 @@ class RunManager:
             if self.state != "running":
                 raise RunError(f"only a running run can pause (state {self.state})")
             self.live.pause()
-            self.run.runtime.learner_thread.pause()
+            self.run.runtime.learner.pause()
             self.state = "paused"
         self._notify("state")
         return self.status()
@@ -136,7 +137,7 @@ class RunManager:
         with self._lock:
             if self.state != "paused":
                 raise RunError(f"only a paused run can resume (state {self.state})")
-            self.run.runtime.learner_thread.resume()
+            self.run.runtime.learner.resume()
             self.live.resume()
             self.state = "running"
         self._notify("state")
@@ -166,14 +167,9 @@ class RunManager:
             self._notify("state")
 
             def on_episode(row: dict) -> None:
-                save_learner(run)  # so `graft export` and a later start under this name find the weights
                 self._notify("episode")
 
-            try:
-                run.runtime.run(max_seconds=request.budget_minutes * 60, on_episode=on_episode)
-            finally:
-                if run.runtime.learner_thread.error is None:
-                    save_learner(run)  # the learner has stopped: written now, with the updates since the last episode
+            run.runtime.run(max_seconds=request.budget_minutes * 60, on_episode=on_episode)
             with self._lock:
                 self.state = "finished"
         except Exception as err:  # the browser shows it; the console process keeps serving
@@ -197,10 +193,11 @@ class RunManager:
             num_demos=cfg.num_demos,
             simulated_human=request.simulated_human,
             realtime_hz=cfg.realtime_hz,
+            learner=cfg.learner,
             overrides=cfg.overrides,
         )
-        run = build_run(spec, run_dir)
-        load_learner(run)  # a name that was run before goes on from its learner checkpoint
+        # A name that was run before goes on from its learner checkpoint.
+        run = build_run(spec, run_dir, budget_steps=int(request.budget_minutes * 60 * (cfg.realtime_hz or 10.0)))
         if cfg.max_episode_steps is not None:
             run.env.max_steps = cfg.max_episode_steps
         period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None
@@ -332,14 +329,15 @@ class RunManager:
         }
         if run is not None:
             runtime = run.runtime
+            learner = runtime.learner.stats()
             status.update(
                 episode=runtime.episode_index,
                 env_steps=runtime.env_steps,
                 wall_s=runtime.wall_s,
                 policy_version=runtime.actor.policy_version,
                 rolling=runtime.metrics.rolling(),
-                learner=runtime.learner_thread.stats(),
-                replay=runtime.learner.buffers.sizes(),
+                learner=learner,
+                replay={k.removeprefix("replay/"): int(v) for k, v in learner.items() if k.startswith("replay/")},
                 views=list(run.config.model.prefix.views),
                 patch_grid=run.config.model.prefix.image_size // run.config.model.prefix.patch_size,
             )
@@ -382,11 +380,11 @@ class RunManager:
             raise RunError(f"unknown run {name!r}", 404)
         return path
 
-    def live_buffers(self, name: str) -> Any:
-        """The replay buffers of `name` if it is the live run (masks saved there reach the learner)."""
+    def live_learner(self, name: str) -> Any:
+        """The learner of `name` if it is the live run (masks sent to it reach its replay), else None."""
         with self._lock:
             if self.run is not None and self.name == name and self.state in ("running", "paused"):
-                return self.run.runtime.learner.buffers
+                return self.run.runtime.learner
         return None
 
     def _notify(self, event: str) -> None:

@@ -1,9 +1,10 @@
 """Headless training: one run to its budget with a live progress bar, checkpoints and resume.
 
-The learner checkpoint (`checkpoints/learner.pt`) is written atomically after every episode; the
-episode logs are the record of experience. On resume, replay is rebuilt from the demonstrations and
-every finished episode log, and the learner continues from its checkpoint, so no episode is lost or
-counted twice (an episode cut by a crash never reached a finished log and is simply run again).
+The learner checkpoint (`checkpoints/learner.pt`) is written atomically by the learner after every
+episode and when it stops; the episode logs are the record of experience. On resume, replay is rebuilt
+from the demonstrations and every finished episode log, and the learner continues from its checkpoint,
+so no episode is lost or counted twice (an episode cut by a crash never reached a finished log and is
+simply run again).
 """
 
 from __future__ import annotations
@@ -17,12 +18,11 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from console.run_factory import Run, RunSpec, build_run, check_prior
+from console.run_factory import LEARNER_CHECKPOINT, Run, RunSpec, build_run, check_prior
 from graft_core.checkpoint import policy_from_prior
 from graft_core.model.policy import GraftPolicy
 from graft_core.runtime.metrics import read_metrics
 
-LEARNER_CHECKPOINT = "checkpoints/learner.pt"
 BUDGET_FILE = "budget.json"
 
 
@@ -36,40 +36,6 @@ class Budget:
     def __post_init__(self) -> None:
         if self.env_steps is None and self.minutes is None:
             raise ValueError("give a budget: env steps, minutes, or both")
-
-
-def save_learner(run: Run) -> Path:
-    """Write the learner checkpoint atomically. While the learner thread runs, it writes the checkpoint at
-    its next iteration boundary and this returns at once, so the control loop never waits on an update."""
-    path = run.run_dir / LEARNER_CHECKPOINT
-    path.parent.mkdir(parents=True, exist_ok=True)
-    episodes = run.runtime.episode_index
-
-    def write(state: dict) -> None:
-        state["episodes"] = episodes
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-
-    run.runtime.learner_thread.snapshot(write)
-    return path
-
-
-def load_learner(run: Run) -> bool:
-    """Go on from the run's learner checkpoint, if it has one; False when it starts afresh.
-
-    Either way, the versions it publishes from now on are above every version a logged episode used
-    with other weights, so a log's policy version names one set of weights.
-    """
-    path = run.run_dir / LEARNER_CHECKPOINT
-    learner = run.runtime.learner
-    found = path.exists()
-    if found:
-        learner.load_state_dict(torch.load(path, weights_only=False))
-    learner.version_above(newest_logged_version(run.run_dir))
-    if found:
-        learner.publish()  # the actor starts from the resumed weights
-    return found
 
 
 def newest_logged_version(run_dir: Path) -> int:
@@ -108,11 +74,10 @@ def open_run(run_dir: Path, spec: RunSpec | None = None, budget: Budget | None =
             budget = Budget(**json.loads(budget_path.read_text()))
     if budget is None:
         raise ValueError("a new run needs a budget")
-    run = build_run(spec, run_dir)
+    run = build_run(spec, run_dir, budget.env_steps)
     tmp = budget_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(dataclasses.asdict(budget)))
     os.replace(tmp, budget_path)
-    load_learner(run)
     return run, budget
 
 
@@ -123,7 +88,6 @@ def train(run: Run, budget: Budget, progress: bool = True) -> list[dict]:
     bar.set_description(f"{run.spec.method} on {run.spec.task}")
 
     def on_episode(row: dict) -> None:
-        save_learner(run)
         bar.update(row["env_steps"] - bar.n)
         learner = row["learner"]
         bar.set_postfix(
@@ -140,5 +104,4 @@ def train(run: Run, budget: Budget, progress: bool = True) -> list[dict]:
         rows = runtime.run(max_env_steps=budget.env_steps, max_seconds=max_seconds, on_episode=on_episode)
     finally:
         bar.close()
-    save_learner(run)
     return rows

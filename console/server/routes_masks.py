@@ -16,18 +16,24 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 
 from console.server import episodes as eps
 from console.server.auth import require_token
+from console.server.errors import GUARDED, WITH_BODY, responses
 from console.server.routes_episodes import loaded
 from console.server.routes_runs import manager
-from console.server.schemas import ProposalsBody
+from console.server.schemas import EpisodeKind, ProposalsBody, RunName
 from graft_core.episode_log import StaleProposals, proposals_lock, proposals_revision, update_proposals
 from graft_core.replay.windows import frame_key
 from graft_core.types import ProposalMasks
 
-router = APIRouter(prefix="/api/runs/{run}/{kind}/{name}", tags=["masks"], dependencies=[Depends(require_token)])
+router = APIRouter(
+    prefix="/api/runs/{run}/{kind}/{name}",
+    tags=["masks"],
+    dependencies=[Depends(require_token)],
+    responses={**GUARDED, **responses(404)},
+)
 
 
 @router.get("/proposals", summary="the episode's proposal masks: frame -> (V, K, P) coverage and (V, K) validity")
-def get_proposals(run: str, kind: str, name: str, request: Request) -> dict:
+def get_proposals(run: RunName, kind: EpisodeKind, name: str, request: Request) -> dict:
     _, ep = loaded(request, run, kind, name)
     shape = eps.mask_shape(manager(request).run_dir(run), list(ep.meta["views"]))
     return {
@@ -77,8 +83,12 @@ def _check(frames: dict, shape: eps.MaskShape, length: int) -> dict[int, Proposa
     return out
 
 
-@router.put("/proposals", summary="save the episode's masks: into its log, and into the live run's replay")
-def put_proposals(run: str, kind: str, name: str, body: ProposalsBody, request: Request) -> dict:
+@router.put(
+    "/proposals",
+    summary="save the episode's masks: into its log, and into the live run's replay",
+    responses={**WITH_BODY, **responses(409)},
+)
+def put_proposals(run: RunName, kind: EpisodeKind, name: str, body: ProposalsBody, request: Request) -> dict:
     path = eps.episode_path(manager(request).run_dir(run), kind, name)
     with proposals_lock(path):
         _, ep = loaded(request, run, kind, name)  # the log as the previous save left it
@@ -90,24 +100,23 @@ def put_proposals(run: str, kind: str, name: str, body: ProposalsBody, request: 
             raise HTTPException(409, str(err)) from err
         finally:
             request.app.state.episode_cache.forget(path)
-        live = manager(request).live_buffers(run)
-        in_replay = 0
+        live = manager(request).live_learner(run)
+        sent = 0
         if live is not None:
             episode_id = ep.record.episode_id
             blank = ProposalMasks(
                 np.zeros((len(shape.views), shape.proposals, shape.patches), np.float32),
                 np.zeros((len(shape.views), shape.proposals), bool),
             )
-            # Frames that lost their masks stop supervising too.
-            for t in sorted(set(ep.record.proposals) | set(proposals)):
-                key = frame_key(episode_id, t)
-                if key in live.frames:
-                    live.set_proposals(key, proposals.get(t, blank))
-                    in_replay += 1
+            # Frames that lost their masks stop supervising too. The learner applies them to the frames its
+            # replay holds (every frame of a finished episode, and of the demonstrations).
+            frames = set(ep.record.proposals) | set(proposals)
+            updates = {frame_key(episode_id, t): proposals.get(t, blank) for t in frames}
+            live.set_proposals(updates)
+            sent = len(updates)
     return {
         "revision": revision,
         "saved_frames": sorted(proposals),
-        "replay_frames_updated": in_replay,
+        "replay_frames_updated": sent,
         "live": live is not None,
-        "proposal_valid_demo_windows": None if live is None else live.proposal_valid_demo_count,
     }

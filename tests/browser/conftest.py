@@ -40,7 +40,7 @@ def free_port() -> int:
 
 class Console:
     def __init__(self, root: Path) -> None:
-        self.manager = tiny_manager(root, max_episode_steps=60)
+        self.manager = tiny_manager(root, max_episode_steps=60, learner="thread")  # a test reads its replay
         self.port, self.viser_port = free_port(), free_port()
         settings = ServerSettings(port=self.port, viser_port=self.viser_port)
         self.app = create_app(self.manager, settings)

@@ -121,7 +121,7 @@ def test_annotate_masks_saved_and_used(console, browser, dashboard):
     assert saved[0].valid[0, 0] and saved[0].valid[1, 1] and side.max() == 1.0 and side.min() == 0.0
     assert np.array_equal(saved[1].masks, saved[0].masks)
     episode_id = read_episode(demos[0]).record.episode_id
-    stored = manager.run.runtime.learner.buffers.frames.proposal_masks(frame_key(episode_id, 0))
+    stored = manager.run.runtime.learner.learner.buffers.frames.proposal_masks(frame_key(episode_id, 0))
     assert np.array_equal(stored.masks, saved[0].masks), "the learner's replay holds the saved masks"
     page.close()
 

@@ -20,8 +20,9 @@ def console_root(tmp_path_factory):
 
 @pytest.fixture(scope="package")
 def live(console_root):
-    """(client, manager) with a run live; its first episode has finished."""
-    manager = tiny_manager(console_root)
+    """(client, manager) with a run live; its first episode has finished. Its learner is a thread, so tests can
+    read its replay (test_api's own runs, and the core tests, exercise the learner process)."""
+    manager = tiny_manager(console_root, learner="thread")
     app = create_app(manager, ServerSettings(), with_viewer=False)
     with TestClient(app, base_url=LOOPBACK) as client:
         manager.start(StartRequest(budget_minutes=30, name="live"))

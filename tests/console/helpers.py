@@ -29,7 +29,10 @@ def tiny_prior(directory: Path) -> Path:
     return directory
 
 
-def tiny_manager(root: Path, realtime_hz: float = 10.0, max_episode_steps: int = EPISODE_STEPS) -> RunManager:
+def tiny_manager(
+    root: Path, realtime_hz: float = 10.0, max_episode_steps: int = EPISODE_STEPS, learner: str = "process"
+) -> RunManager:
+    """`learner` "thread" keeps the learner in this process, for tests that look into its replay."""
     prior = tiny_prior(root / "prior")
     return RunManager(
         ManagerConfig(
@@ -39,6 +42,7 @@ def tiny_manager(root: Path, realtime_hz: float = 10.0, max_episode_steps: int =
             realtime_hz=realtime_hz,
             max_episode_steps=max_episode_steps,
             overrides=OVERRIDES,
+            learner=learner,
         )
     )
 

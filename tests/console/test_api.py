@@ -186,7 +186,7 @@ def test_oversized_upload_is_refused(live, console_root):
 def test_saved_masks_reach_the_log_and_the_learner(live, console_root):
     client, manager = live
     name, info = _demo(client)
-    buffers = manager.run.runtime.learner.buffers
+    buffers = manager.run.runtime.learner.learner.buffers
     had_masks = set(info["proposal_frames"])  # the recorded demo's own, if any
     # First frame 2 gets masks of its own, so the save below has a frame whose masks it takes away.
     v, k, p = len(info["views"]), info["max_proposals"], info["grid"] ** 2
@@ -425,14 +425,19 @@ def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_fr
     assert spec.task == manager.request.task and iteration == manager.run.runtime.learner.iteration >= 3
     episodes = manager.status()["episode"]
 
-    # A new start under the name builds the run from its logs and its learner checkpoint (built here
-    # without starting it, so no update can run before the check).
+    # A new start under the name builds the run from its logs and its learner checkpoint (its learner
+    # process started paused, so no update can run before the check).
     run = manager._build(StartRequest(budget_minutes=5, name="again"))
+    learner = run.runtime.learner
+    learner.pause()
+    learner.start()
     try:
-        assert run.runtime.learner.iteration == iteration, "the learner started over from the prior"
+        wait_for(lambda: learner.stats()["state"] == "running" and learner.publisher.latest() is not None, 120)
+        assert learner.iteration == iteration, "the learner started over from the prior"
         assert run.runtime.episode_index == episodes
-        assert run.runtime.learner.publisher.latest().version == iteration  # the actor starts from those weights
+        assert learner.publisher.latest().version == iteration  # the actor starts from those weights
     finally:
+        learner.stop(save=False)
         manager.live.close()
 
 

@@ -61,8 +61,7 @@ class FakeRuntime:
         self.reset_requested = threading.Event()
         self.actor = SimpleNamespace(policy_version=0)
         self.metrics = SimpleNamespace(rolling=dict)
-        self.learner_thread = SimpleNamespace(stats=dict)
-        self.learner = SimpleNamespace(buffers=SimpleNamespace(sizes=dict))
+        self.learner = SimpleNamespace(stats=dict)
 
     def request_reset(self) -> None:
         self.reset_requested.set()

@@ -7,10 +7,12 @@ from types import SimpleNamespace
 
 import torch
 
-from console.training import LEARNER_CHECKPOINT, load_learner
+from console.run_factory import LEARNER_CHECKPOINT
+from console.training import newest_logged_version
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 from graft_core.replay.buffer import ReplayBuffers
+from graft_core.runtime.learner_link import restore_learner
 from tests.tiny_config import tiny_run_config
 
 
@@ -29,6 +31,11 @@ def _checkpoint(run, iteration: int) -> None:
     path = run.run_dir / LEARNER_CHECKPOINT
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(run.runtime.learner.state_dict(), path)
+
+
+def load_learner(run) -> bool:
+    """What a run's learner does as it starts (in its process or thread): restore, then publish above the logs."""
+    return restore_learner(run.runtime.learner, run.run_dir / LEARNER_CHECKPOINT, newest_logged_version(run.run_dir))
 
 
 def test_a_checkpoint_older_than_the_logs_publishes_above_them(tmp_path):

@@ -26,6 +26,7 @@ def test_replay_rebuilt_from_logs_matches_the_live_replay(tmp_path):
         method="graft",
         prior_dir=str(tiny_prior(tmp_path / "prior")),
         num_demos=2,
+        learner="thread",  # the test reads the live replay
         overrides=OVERRIDES,
     )
     run = build_run(spec, tmp_path / "run")
@@ -33,9 +34,9 @@ def test_replay_rebuilt_from_logs_matches_the_live_replay(tmp_path):
     # The task says "unlikely to recover" on steps 4-9 of every episode, so the simulated human takes over
     # and intervention windows enter the demo buffer beside the demonstrations'.
     run.human.recoverable = lambda: not 4 <= run.env.steps < 10
-    demo_windows_at_start = run.runtime.learner.buffers.num_demo
+    demo_windows_at_start = run.runtime.learner.learner.buffers.num_demo
     run.runtime.run(max_env_steps=75)
-    live = run.runtime.learner.buffers
+    live = run.runtime.learner.learner.buffers
     assert live.num_online > 0 and live.num_demo > demo_windows_at_start, "no intervention windows to rebuild"
 
     episodes, errors = load_episodes(run.run_dir / "episodes")
