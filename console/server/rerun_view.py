@@ -4,7 +4,10 @@ rerun-sdk's in-process web-viewer server listens on every interface and has no b
 console does not run it. Instead it takes the viewer's static files (HTML, JS, Wasm) once from the
 `rerun` executable that ships in the rerun-sdk wheel, started bound to 127.0.0.1 on a free port and
 stopped as soon as the files are copied, and serves them itself under /rerun/. The viewer then
-opens `/rerun/?url=<the episode's .rrd route>`: same origin, same token, no network, nothing left running.
+opens `/rerun/index.html?url=<the episode's recording>`: same origin, same token, no network, nothing left
+running. This viewer streams a `url=` only when it is an absolute http(s) URL whose path ends in `.rrd`
+(a query, such as the token, is kept but does not count), so the link names
+`http://<host>/api/runs/.../recording.rrd`.
 """
 
 from __future__ import annotations
@@ -23,25 +26,29 @@ from graft_core.episode_log import read_episode
 
 VIEWER_FILES = ("index.html", "re_viewer.js", "re_viewer_bg.wasm", "favicon.ico")
 _lock = threading.Lock()
+RRD_LAYOUT = 2  # what episode_to_rrd logs; a change here converts cached episodes again
 
 
 def episode_to_rrd(mcap_path: Path, rrd_path: Path) -> Path:
-    """One episode as a Rerun recording: both cameras, TCP pose, actions, h_t and reward on a `step` timeline."""
+    """One episode as a Rerun recording: both cameras, TCP pose and path, actions, h_t, reward on a `step` timeline."""
     import rerun as rr
 
     ep = read_episode(mcap_path)
     record = ep.record
     rec = rr.RecordingStream("graft_episode", recording_id=record.episode_id)
     tmp = rrd_path.with_name(rrd_path.name + ".tmp")
-    rec.save(tmp)
+    rec.save(tmp, default_blueprint=_layout(list(record.observations[0]["images"])))
     rec.log("episode", rr.TextDocument(_describe(ep.meta)), static=True)
+    tcp = np.asarray([np.asarray(obs["state"], dtype=np.float32)[:3] for obs in record.observations])
+    rec.log("world/tcp_path", rr.LineStrips3D([tcp]), static=True)  # where the end effector went
     for t, obs in enumerate(record.observations):
         rec.set_time("step", sequence=t)
         for view, image in obs["images"].items():
             rec.log(f"camera/{view}", rr.Image(image))
         state = np.asarray(obs["state"], dtype=np.float32)
         w, x, y, z = (float(v) for v in state[3:7])
-        rec.log("world/ee", rr.Transform3D(translation=state[:3], quaternion=rr.Quaternion(xyzw=[x, y, z, w])))
+        pose = rr.Transform3D(translation=state[:3], quaternion=rr.Quaternion(xyzw=[x, y, z, w]))
+        rec.log("world/ee", pose, rr.TransformAxes3D(0.05))  # the end-effector frame, drawn as axes
         rec.log("state/gripper_opening", rr.Scalars(float(state[7])))
         if t < len(record.actions):
             for i, name in enumerate(("dx", "dy", "dz", "rx", "ry", "rz", "gripper")):
@@ -54,6 +61,25 @@ def episode_to_rrd(mcap_path: Path, rrd_path: Path) -> Path:
     return rrd_path
 
 
+def _layout(views: list[str]):
+    """The viewer's opening layout: the cameras and the end effector above, the step scalars below."""
+    import rerun.blueprint as rrb
+
+    cameras = [rrb.Spatial2DView(origin=f"camera/{view}", name=view) for view in views]
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(*cameras, rrb.Spatial3DView(origin="world", name="end effector")),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="action", name="action"),
+                rrb.TimeSeriesView(contents=["intervention", "reward", "state/**"], name="h_t, reward, gripper"),
+                rrb.TextDocumentView(origin="episode", name="episode"),
+                column_shares=[2, 2, 1],
+            ),
+        ),
+        collapse_panels=False,
+    )
+
+
 def _describe(meta: dict) -> str:
     keys = ("episode_id", "task", "method", "length", "success", "failure_mode", "interventions", "instruction")
     return "\n".join(f"{k}: {meta.get(k)}" for k in keys)
@@ -62,7 +88,8 @@ def _describe(meta: dict) -> str:
 def cached_rrd(mcap_path: Path, cache_dir: Path) -> Path:
     """The episode's .rrd, converted once per version of its log."""
     cache_dir.mkdir(parents=True, exist_ok=True)
-    rrd = cache_dir / f"{mcap_path.parent.name}_{mcap_path.stem}_{mcap_path.stat().st_mtime_ns}.rrd"
+    version = f"v{RRD_LAYOUT}_{mcap_path.stat().st_mtime_ns}"
+    rrd = cache_dir / f"{mcap_path.parent.name}_{mcap_path.stem}_{version}.rrd"
     with _lock:
         if not rrd.exists():
             episode_to_rrd(mcap_path, rrd)

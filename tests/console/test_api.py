@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import urllib.parse
 
 import numpy as np
 import pytest
@@ -453,11 +454,12 @@ def test_control_without_a_live_run(tmp_path):
 def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live, console_root, tmp_path):
     from rerun.chunk import RrdReader
 
-    client, _ = live
+    client, manager = live
     name = client.get("/api/runs/live/episodes").json()["episodes"][0]["name"]
     response = client.get(f"/api/runs/live/episodes/{name}/rrd")
     assert response.status_code == 200
     assert response.content[:4] == b"RRF2", "not a Rerun .rrd stream"
+    response_bytes = response.content
     rrd = tmp_path / "episode.rrd"
     rrd.write_bytes(response.content)
     record = read_episode(console_root / "runs" / "live" / "episodes" / f"{name}.mcap").record
@@ -471,6 +473,22 @@ def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live, console
         assert rows.get(f"/camera/{view}") == frames, (view, rows)
     assert rows.get("/world/ee") == frames
     assert rows.get("/intervention") == rows.get("/reward") == rows.get("/action/gripper") == steps
+    # The viewer streams a url= only when it is absolute and its path ends in .rrd: a relative path, or one
+    # ending in /rrd, leaves it on its welcome page ("Failed to parse URL").
     response = client.get(f"/api/runs/live/episodes/{name}/rerun", follow_redirects=False)
-    assert response.status_code == 307 and response.headers["location"].startswith("/rerun/index.html?url=")
+    assert response.status_code == 307
+    location = urllib.parse.urlsplit(response.headers["location"])
+    assert location.path == "/rerun/index.html"
+    (url,) = urllib.parse.parse_qs(location.query)["url"]
+    assert url == f"{LOOPBACK}/api/runs/live/episodes/{name}/recording.rrd"
+    assert client.get(url).content == response_bytes
     assert client.get("/rerun/secrets.txt").status_code == 404
+    # With a token: the recording's URL carries it; the viewer's own files, loaded by relative URLs, need none.
+    settings = ServerSettings.for_host("0.0.0.0", 8000, 8080)
+    tokened = TestClient(create_app(manager, settings, with_viewer=False))  # no lifespan: the live run goes on
+    response = tokened.get(f"/api/runs/live/episodes/{name}/rerun?token={settings.token}", follow_redirects=False)
+    (url,) = urllib.parse.parse_qs(urllib.parse.urlsplit(response.headers["location"]).query)["url"]
+    assert urllib.parse.urlsplit(url).path.endswith("/recording.rrd") and f"token={settings.token}" in url
+    assert tokened.get(url).content == response_bytes
+    assert tokened.get(url.split("?")[0]).status_code == 401
+    assert tokened.get("/rerun/index.html").status_code == 200
