@@ -132,11 +132,12 @@ CACHE_MEMORY_SHARE = 0.4  # of the memory available when the learner starts, at 
 
 
 def expected_frames(spec: RunSpec, budget_steps: int | None, demo_frames: int) -> int | None:
-    """Replay frames a run will hold: its demonstrations' and one per env step plus one per episode
-    (the first observation), for which the cache keeps a slot so no frame's prefix runs twice."""
+    """Replay frames a run will hold: its demonstrations' and one per env step plus one per episode (its
+    first observation), with room for the episode that runs past the budget and for person-made episodes;
+    the cache keeps a slot for each, so no frame's prefix runs twice."""
     if budget_steps is None:
         return None
-    return demo_frames + budget_steps + budget_steps // 20 + 64
+    return demo_frames + int(budget_steps * 1.1) + 1_000
 
 
 def sized_cache(cfg: RunConfig, frames: int | None) -> RunConfig:

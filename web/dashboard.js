@@ -72,6 +72,7 @@ function renderStatus(s) {
     ["episode · step", fmt(s.episode, 0) + " · " + fmt(s.episode_step, 0)], ["env steps", fmt(s.env_steps, 0)],
     ["rolling success", fmt(r.rolling_success)], ["intervention rate", fmt(r.intervention_rate)],
     ["episode length", fmt(r.episode_length, 1)], ["policy version", fmt(s.policy_version, 0)],
+    ["learning process", (l.state || "–") + (l.restarts ? " · restarted " + l.restarts + "x" : "")],
     ["learner steps/s", fmt(l.steps_per_s)], ["cache hit rate", fmt(l["cache/hit_rate"])],
     ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
   ];

@@ -20,10 +20,24 @@ class StatusPanel:
             f"**{status.get('run') or 'no run'}** · {status['state']}"
             + (f" · episode {status.get('episode')} step {status.get('episode_step')}" if "episode" in status else "")
             + (f" · success {rolling.get('rolling_success', 0):.0%}" if rolling else "")
+            + learner_line(status.get("learner"))
             + (f"\n\n*{status['error']}*" if status.get("error") else "")
         )
         if self.text.content != text:
             self.text.content = text
+
+
+def learner_line(learner: dict | None) -> str:
+    """The learner's process state for the panel: said only when it is not simply learning (a person should
+    see at once that the learner died and is being restarted, or failed)."""
+    if not learner:
+        return ""
+    state, restarts = learner.get("state", "running"), int(learner.get("restarts", 0) or 0)
+    if state == "running" and restarts == 0:
+        return ""
+    line = f"\n\nLearner **{state}**" + (f" · restarted {restarts}x" if restarts else "")
+    error = str(learner.get("last_error") or "").strip().splitlines()
+    return line + (f" · last: *{error[-1][:160]}*" if error and state != "running" else "")
 
 
 def populate_status_panel(server: viser.ViserServer, dashboard_url: str) -> StatusPanel:

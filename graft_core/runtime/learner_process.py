@@ -41,6 +41,7 @@ from graft_core.runtime.shipping import pack_episode, shared_state, unpack_episo
 from graft_core.types import EpisodeRecord, FrameKey, ProposalMasks
 
 STATS_PERIOD_S = 0.25  # how often the child reports its figures
+START_TIMEOUT_S = 300.0  # how long a resumed run waits for its learner's restored weights
 MAX_FAILED_STARTS = 3  # learners in a row that died before their first update: the run fails
 
 
@@ -79,6 +80,7 @@ class LearnerProcess:
         self._commands = self._events = None
         self._supervisor: threading.Thread | None = None
         self._stopping = threading.Event()
+        self._started = threading.Event()  # the first learner has restored and published
         self._paused = False
         self._stats: dict = {}
         self._started_at: float | None = None
@@ -120,6 +122,8 @@ class LearnerProcess:
         with self._lock:
             self._spawn_locked()
         self._supervisor.start()
+        if self.checkpoint_path.exists():  # a resumed run's actor starts from the checkpoint's weights
+            self._started.wait(START_TIMEOUT_S)
 
     def stop(self, save: bool = True, timeout: float = 60.0) -> None:
         if self._stopping.is_set():
@@ -223,6 +227,7 @@ class LearnerProcess:
             self.state = "failed"
             message = self.last_error or f"the learner process exited with code {code}"
             self._error = RuntimeError(f"the learner process failed {self._failed_starts} times in a row: {message}")
+            self._started.set()
             return True
         self.last_error = self.last_error or f"the learner process exited with code {code}"
         self.state = "restarting"
@@ -259,6 +264,7 @@ class LearnerProcess:
                 self.restart_seconds.append(time.monotonic() - self._restart_began)
             self.state = "running"
             self._failed_starts = 0
+            self._started.set()
         elif kind == "error":
             self.last_error = event[1]
 
@@ -338,6 +344,7 @@ def _serve(learner, episodes, commands, events, iteration, ready, checkpoint_pat
             elif kind == "stop":
                 if command[1]:
                     write_checkpoint(checkpoint_path, learner.state_dict(), episodes)
+                events.put(("stats", _figures(learner, episodes, window, latest)))
                 events.put(("stopped", learner.iteration))
                 events.close()
                 events.join_thread()
@@ -350,11 +357,16 @@ def _serve(learner, episodes, commands, events, iteration, ready, checkpoint_pat
         now = time.monotonic()
         if now - last_report >= STATS_PERIOD_S:
             last_report = now
-            figures = {"iteration": float(learner.iteration), "episodes": float(episodes)}
-            if window:
-                figures["steps_per_s"] = len(window) / sum(window)
-            replay = {f"replay/{k}": float(v) for k, v in learner.buffers.sizes().items()}
-            events.put(("stats", {**figures, **(latest.metrics if latest else {}), **replay}))
+            events.put(("stats", _figures(learner, episodes, window, latest)))
+
+
+def _figures(learner: Learner, episodes: int, window, latest) -> dict:
+    """The learner's figures as the actor's side shows them: counters, speed, losses, replay sizes."""
+    figures = {"iteration": float(learner.iteration), "episodes": float(episodes)}
+    if window:
+        figures["steps_per_s"] = len(window) / sum(window)
+    replay = {f"replay/{k}": float(v) for k, v in learner.buffers.sizes().items()}
+    return {**figures, **(latest.metrics if latest else {}), **replay}
 
 
 def _commands(commands, timeout: float):

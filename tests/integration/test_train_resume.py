@@ -55,7 +55,7 @@ def _trained_run(prior, demos, run_dir, method: str, steps: int = 300) -> None:
 def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_and_demos, tmp_path):
     prior, demos = tiny_prior_and_demos
     run_dir = tmp_path / "run"
-    budget = 450
+    budget = 900  # room for the learner process to start and update before the kill
     proc = _train(
         [
             "--task",
@@ -216,3 +216,51 @@ def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_d
     longer = SuccessBenchConfig(out_dir=tmp_path, prior_dir=prior, budget_steps=400, eval_episodes=1)
     with pytest.raises(RuntimeError, match="another protocol"):
         run_cell(longer, "centrifuge_tube_load", "rl-cp", 0, progress=False)
+
+
+def test_a_learner_killed_mid_run_is_restarted_with_nothing_lost_or_doubled(tiny_prior_and_demos, tmp_path):
+    import threading
+
+    from console.run_factory import RunSpec, build_run, replay_from_logs
+
+    prior, demos = tiny_prior_and_demos
+    overrides = {"replay": {"batch_size": 8, "min_online_windows": 10}, "learner": {"publish_period": 2}}
+    spec = RunSpec(task=TASK, demos_dir=str(demos), num_demos=2, prior_dir=str(prior), overrides=overrides)
+    run = build_run(spec, tmp_path / "run", budget_steps=2_000)
+    run.env.max_steps = 40
+    link = run.runtime.learner
+    killed: dict = {}
+
+    def kill_once_learning() -> None:
+        while link.iteration < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        killed["pid"], killed["iteration"], killed["at"] = link.pid, link.iteration, time.monotonic()
+        os.kill(link.pid, signal.SIGKILL)
+        while link.restarts == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        killed["noticed_s"] = time.monotonic() - killed["at"]
+
+    deadline = time.monotonic() + 300
+    killer = threading.Thread(target=kill_once_learning)
+    killer.start()
+
+    def stop_once_the_new_weights_ran(row: dict) -> None:
+        if "noticed_s" in killed and row["policy_version"] > killed["iteration"] or time.monotonic() > deadline:
+            run.runtime.stop()
+
+    rows = run.runtime.run(max_env_steps=20_000, on_episode=stop_once_the_new_weights_ran)
+    killer.join()
+    assert link.restarts == 1 and killed["noticed_s"] < 1.0 and link.pid != killed["pid"]
+    assert link.error is None and link.stats()["state"] == "stopped"
+
+    records, errors = load_episodes(tmp_path / "run" / "episodes")
+    assert not errors and len(records) == len(rows) == rows[-1]["episode"] + 1
+    # The learner went on learning after the restart, and the actor used its new weights: versions rise.
+    versions = [r["policy_version"] for r in rows]
+    assert versions == sorted(versions) and versions[-1] > killed["iteration"]
+    final = torch.load(tmp_path / "run" / "checkpoints" / "learner.pt", weights_only=False)
+    assert final["episodes"] == len(records) and final["iteration"] > killed["iteration"]
+    # Replay in the restarted learner holds every finished episode exactly once.
+    rebuilt = replay_from_logs(spec, tmp_path / "run", run.config, records)
+    assert link.stats()["replay/online"] == rebuilt.num_online
+    assert link.stats()["replay/frames"] == len(rebuilt.frames)
