@@ -4,17 +4,16 @@ from __future__ import annotations
 
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi import FastAPI
+from fastapi.responses import RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
-from console.run_manager import RunError, RunManager
-from console.server import routes_control, routes_episodes, routes_masks, routes_rerun, routes_runs, streams
-from console.server.episodes import EpisodeCache, NotFound
+from console.run_manager import RunManager
+from console.server import errors, routes_control, routes_episodes, routes_masks, routes_rerun, routes_runs, streams
+from console.server.episodes import EpisodeCache
 from console.server.limits import BodySizeLimit
 from console.server.settings import ServerSettings
 from console.viewer.camera_stream import CameraStream
-from graft_core.episode_log import EpisodeLogError
 
 
 def create_app(manager: RunManager, settings: ServerSettings, with_viewer: bool = True) -> FastAPI:
@@ -51,17 +50,7 @@ def create_app(manager: RunManager, settings: ServerSettings, with_viewer: bool 
     app.state.viser_url, app.state.viewer = viser_url, None
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
 
-    @app.exception_handler(RunError)
-    async def _run_error(_: Request, err: RunError) -> JSONResponse:
-        return JSONResponse({"detail": str(err)}, status_code=err.status)
-
-    @app.exception_handler(NotFound)
-    async def _not_found(_: Request, err: NotFound) -> JSONResponse:
-        return JSONResponse({"detail": str(err)}, status_code=404)
-
-    @app.exception_handler(EpisodeLogError)
-    async def _bad_log(_: Request, err: EpisodeLogError) -> JSONResponse:
-        return JSONResponse({"detail": f"unreadable episode log: {err.reason}"}, status_code=422)
+    errors.install(app)  # every refusal with the body its route documents
 
     for module in (routes_runs, routes_control, routes_episodes, routes_masks, routes_rerun, streams):
         app.include_router(module.router)

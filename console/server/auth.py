@@ -14,6 +14,7 @@ import secrets
 from urllib.parse import urlsplit
 
 from fastapi import HTTPException, Request, WebSocket
+from fastapi.exceptions import RequestValidationError
 
 from console.server.settings import is_loopback
 
@@ -89,5 +90,7 @@ def owner_of(request: Request) -> str:
     """Who is asking: the `X-Graft-Owner` header (one per browser tab), else "api"."""
     owner = request.headers.get("x-graft-owner", "api")
     if not OWNER.fullmatch(owner):
-        raise HTTPException(422, "X-Graft-Owner: 1-64 letters, digits or _ . : -")
+        # In the validation shape every 422 of the API has.
+        error = {"loc": ("header", "x-graft-owner"), "msg": "X-Graft-Owner: 1-64 letters, digits or _ . : -"}
+        raise RequestValidationError([{**error, "type": "value_error"}])
     return owner

@@ -11,10 +11,17 @@ import numpy as np
 from fastapi import APIRouter, Depends, Request
 
 from console.server.auth import owner_of, require_token
+from console.server.errors import GUARDED, WITH_BODY, responses
 from console.server.routes_runs import manager
 from console.server.schemas import ActionBody, GoalBody, GripperBody, MarkBody, TakeOverBody
 
-router = APIRouter(prefix="/api/control", tags=["control"], dependencies=[Depends(require_token)])
+# Every control route answers 409 when no run is live, or when someone else drives.
+router = APIRouter(
+    prefix="/api/control",
+    tags=["control"],
+    dependencies=[Depends(require_token)],
+    responses={**GUARDED, **responses(409)},
+)
 
 
 @router.get("/driver", summary="who drives the robot (null: the policy)")
@@ -22,7 +29,11 @@ def driver(request: Request) -> dict:
     return manager(request).driver()
 
 
-@router.post("/take-over", summary="the policy stops acting; the robot holds (gripper as it was) until commanded")
+@router.post(
+    "/take-over",
+    summary="the policy stops acting; the robot holds (gripper as it was) until commanded",
+    responses=WITH_BODY,
+)
 def take_over(request: Request, body: TakeOverBody | None = None) -> dict:
     return manager(request).take_over(owner_of(request), None if body is None else body.lease_s)
 
@@ -37,23 +48,27 @@ def hand_back(request: Request) -> dict:
     return manager(request).hand_back(owner_of(request))
 
 
-@router.post("/action", summary="one normalised delta action, executed at the next control step (h = 1)")
+@router.post(
+    "/action", summary="one normalised delta action, executed at the next control step (h = 1)", responses=WITH_BODY
+)
 def action(body: ActionBody, request: Request) -> dict:
     return manager(request).command(owner_of(request), np.asarray(body.action, dtype=np.float64))
 
 
-@router.post("/goal", summary="drive the TCP towards a goal pose, one clipped delta action per step")
+@router.post(
+    "/goal", summary="drive the TCP towards a goal pose, one clipped delta action per step", responses=WITH_BODY
+)
 def goal(body: GoalBody, request: Request) -> dict:
     wxyz = None if body.wxyz is None else np.asarray(body.wxyz)
     return manager(request).set_goal(owner_of(request), np.asarray(body.position), wxyz)
 
 
-@router.post("/gripper", summary="set the gripper command (-1 closed .. +1 open)")
+@router.post("/gripper", summary="set the gripper command (-1 closed .. +1 open)", responses=WITH_BODY)
 def gripper(body: GripperBody, request: Request) -> dict:
     return manager(request).set_gripper(owner_of(request), body.value)
 
 
-@router.post("/mark", summary="the person's verdict: ends the episode with this outcome")
+@router.post("/mark", summary="the person's verdict: ends the episode with this outcome", responses=WITH_BODY)
 def mark(body: MarkBody, request: Request) -> dict:
     return manager(request).mark(owner_of(request), body.success)
 

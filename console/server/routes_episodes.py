@@ -11,9 +11,17 @@ from PIL import Image
 
 from console.server import episodes as eps
 from console.server.auth import require_token
+from console.server.errors import GUARDED, responses
 from console.server.routes_runs import manager
+from console.server.schemas import EpisodeKind, RunName
 
-router = APIRouter(prefix="/api/runs/{run}", tags=["episodes"], dependencies=[Depends(require_token)])
+router = APIRouter(
+    prefix="/api/runs/{run}",
+    tags=["episodes"],
+    dependencies=[Depends(require_token)],
+    responses={**GUARDED, **responses(404)},
+)
+BINARY = {"content": {"application/octet-stream": {}}, "description": "the file"}
 
 
 def png_bytes(image: np.ndarray) -> bytes:
@@ -28,19 +36,24 @@ def loaded(request: Request, run: str, kind: str, name: str):
 
 
 @router.get("/{kind}", summary="episodes (kind=episodes) or demonstrations (kind=demos) with outcome and interventions")
-def list_episodes(run: str, kind: str, request: Request) -> dict:
+def list_episodes(run: RunName, kind: EpisodeKind, request: Request) -> dict:
     rows, errors = eps.summaries(manager(request).run_dir(run), kind)
     return {"run": run, "kind": kind, "episodes": rows, "unreadable": errors}
 
 
-@router.get("/{kind}/{name}/mcap", summary="download the episode's MCAP log (opens in Foxglove)")
-def download(run: str, kind: str, name: str, request: Request) -> FileResponse:
+@router.get(
+    "/{kind}/{name}/mcap",
+    summary="download the episode's MCAP log (opens in Foxglove)",
+    response_class=FileResponse,
+    responses={200: BINARY},
+)
+def download(run: RunName, kind: EpisodeKind, name: str, request: Request) -> FileResponse:
     path = eps.episode_path(manager(request).run_dir(run), kind, name)
     return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
 
 @router.get("/{kind}/{name}", summary="one episode: length, views, per-step actions, interventions and rewards")
-def episode(run: str, kind: str, name: str, request: Request) -> dict:
+def episode(run: RunName, kind: EpisodeKind, name: str, request: Request) -> dict:
     path, ep = loaded(request, run, kind, name)
     record = ep.record
     shape = eps.mask_shape(manager(request).run_dir(run), list(ep.meta["views"]))
@@ -63,8 +76,13 @@ def episode(run: str, kind: str, name: str, request: Request) -> dict:
     }
 
 
-@router.get("/{kind}/{name}/frames/{t}/{view}.png", summary="camera image of observation s_t")
-def frame(run: str, kind: str, name: str, t: int, view: str, request: Request) -> Response:
+@router.get(
+    "/{kind}/{name}/frames/{t}/{view}.png",
+    summary="camera image of observation s_t",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}, "description": "the image"}},
+)
+def frame(run: RunName, kind: EpisodeKind, name: str, t: int, view: str, request: Request) -> Response:
     _, ep = loaded(request, run, kind, name)
     observations = ep.record.observations
     if not 0 <= t < len(observations):

@@ -7,10 +7,12 @@ from fastapi import APIRouter, Depends, Request
 import sim
 from console.run_manager import RunManager, StartRequest
 from console.server.auth import require_token
+from console.server.errors import GUARDED, WITH_BODY, responses
 from console.server.schemas import StartBody
 from graft_core.config import METHODS
 
-router = APIRouter(prefix="/api", tags=["runs"], dependencies=[Depends(require_token)])
+router = APIRouter(prefix="/api", tags=["runs"], dependencies=[Depends(require_token)], responses=GUARDED)
+CONFLICT = responses(409)
 
 
 def manager(request: Request) -> RunManager:
@@ -37,22 +39,26 @@ def runs(request: Request) -> list[dict]:
     return manager(request).list_runs()
 
 
-@router.post("/runs", summary="start a run (task, method, budget); resumes a run of the same name and settings")
+@router.post(
+    "/runs",
+    summary="start a run (task, method, budget); resumes a run of the same name and settings",
+    responses={**WITH_BODY, **responses(409, 503)},
+)
 def start(body: StartBody, request: Request) -> dict:
     return manager(request).start(StartRequest(**body.model_dump()))
 
 
-@router.post("/run/pause", summary="pause the control loop and the learner")
+@router.post("/run/pause", summary="pause the control loop and the learner", responses=CONFLICT)
 def pause(request: Request) -> dict:
     return manager(request).pause()
 
 
-@router.post("/run/resume")
+@router.post("/run/resume", summary="resume a paused run", responses=CONFLICT)
 def resume(request: Request) -> dict:
     return manager(request).resume()
 
 
-@router.post("/run/stop", summary="stop the live run (the running episode is discarded)")
+@router.post("/run/stop", summary="stop the live run (the running episode is discarded)", responses=CONFLICT)
 def stop(request: Request) -> dict:
     return manager(request).stop()
 
