@@ -152,6 +152,7 @@ class Learner:
         self.target_pick = torch.Generator().manual_seed(cfg.seed + TARGET_SUBSET_SEED_OFFSET)
         self.iteration = 0
         self.q_gate_open = lcfg.q_gate_period <= 0  # no gate: the Q term follows `q_warmup` alone
+        self.rank_metrics: dict[str, float] = {}  # the latest ranking figures, logged with every iteration
         # Published version = iteration + offset. A resumed run raises the offset so that no version a
         # logged episode already used names other weights (see `version_above`).
         self.version_offset = 0
@@ -182,7 +183,8 @@ class Learner:
         batch, prefix_s, state_s, metrics = self._critic_phase()
         if lcfg.q_gate_period > 0:
             if self.iteration % lcfg.q_gate_period == 0:
-                metrics.update(self.update_gate())
+                self.update_gate()
+            metrics.update(self.rank_metrics)
             metrics["actor/q_gate_open"] = float(self.q_gate_open)
         warming = self.iteration < lcfg.critic_warmup  # the critic warm-up: the actor is left as it is
         if lcfg.critic_warmup > 0:
@@ -307,16 +309,16 @@ class Learner:
 
     def update_gate(self) -> dict[str, float]:
         """Measure the critics' ranking (`rank_figures`) and open the Q term's gate once both figures reach
-        their thresholds; an open gate stays open (and is not measured again). A figure that cannot be
-        measured yet (too few held-out windows, one class only) is left out of the metrics."""
-        if self.q_gate_open:
-            return {}
+        their thresholds; an open gate stays open whatever later figures say (they are still measured and
+        logged). A figure that cannot be measured yet (too few held-out windows, one class only) is left
+        out of the metrics."""
         corr, area, n = self.rank_figures()
         lcfg = self.cfg.learner
         if corr >= lcfg.q_gate_min_corr and area >= lcfg.q_gate_min_auc:  # False for NaN
             self.q_gate_open = True
         figures = {"critic/rank_corr": corr, "critic/rank_auc": area}
-        return {"critic/rank_windows": float(n), **{k: v for k, v in figures.items() if np.isfinite(v)}}
+        self.rank_metrics = {"critic/rank_windows": float(n), **{k: v for k, v in figures.items() if np.isfinite(v)}}
+        return self.rank_metrics
 
     def _q_off_data(self, prefix_s: PrefixOutput, state_s: Tensor, critic_state: Tensor) -> Tensor:
         """The critics at chunks other than the replay's for the same states: `conservative_samples`

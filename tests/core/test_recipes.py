@@ -237,9 +237,9 @@ def test_gate_holds_the_q_term_off_until_the_critics_rank(monkeypatch):
     stats = gated.step()
     assert stats.metrics["actor/q_gate_open"] == 1.0 and stats.metrics["actor/q_weight"] == 1.0
     assert stats.metrics["critic/rank_corr"] == 0.6
-    figures["value"] = (0.0, 0.5, 100)  # once open it stays open, and is not measured again
+    figures["value"] = (0.0, 0.5, 100)  # once open it stays open; the figures are still logged
     stats = gated.step()
-    assert stats.metrics["actor/q_gate_open"] == 1.0 and "critic/rank_corr" not in stats.metrics
+    assert stats.metrics["actor/q_gate_open"] == 1.0 and stats.metrics["critic/rank_corr"] == 0.0
     # The open gate survives a checkpoint.
     restored = _learner(cfg)
     restored.load_state_dict(gated.state_dict())
