@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: console test test-fast lint
+.PHONY: console test test-fast lint mutants
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -26,3 +26,11 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+
+# Mutation testing, not part of CI (docs/mutation.md): mutmut over the learner, the losses, replay and runtime,
+# configured in pyproject.toml's [tool.mutmut]; lists the mutants no test killed. A subset:
+# make mutants MUTANTS='graft_core.losses*'. Workers: MUTANT_JOBS (default 2).
+mutants: $(STAMP)
+	$(PY) -c "import mutmut" 2>/dev/null || $(PY) -m pip install -q mutmut
+	MUJOCO_GL=egl $(VENV)/bin/mutmut run --max-children $(or $(MUTANT_JOBS),2) $(MUTANTS)
+	$(VENV)/bin/mutmut results | grep -E ': (survived|timeout|suspicious|segfault)' || echo "no surviving mutant"
