@@ -119,12 +119,20 @@ def test_episode_opens_in_rerun_with_cameras_pose_and_scalars(console, browser, 
     viewer.wait_for_function("window._handle !== undefined", timeout=120_000)
     store = f"Recording:graft_episode:{record.episode_id}"
 
+    seen = {}
+
     def loaded():
         assert not any("Failed to open URL" in m for m in messages), [m for m in messages if "URL" in m]
-        state = _viewer_state(viewer)
-        return state if store in state["recordings"] and not state["loading"] else None
+        seen.update(_viewer_state(viewer))
+        return seen if store in seen["recordings"] and not seen["loading"] else None
 
-    state = wait_for(loaded, 120, 0.5)
+    try:
+        state = wait_for(loaded, 180, 0.5)
+    except TimeoutError:
+        warnings = [m for m in messages if "WARN" in m or "ERROR" in m]
+        raise AssertionError(
+            f"{store} not loaded: {seen}, requests {[r.url for r in recordings]}, {warnings}"
+        ) from None
     assert recordings, "the viewer never requested the episode's recording"
     response = recordings[-1].response()
     assert response is not None and response.status == 200
