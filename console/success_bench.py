@@ -250,6 +250,10 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "episodes": len(rows),
         "env_steps": rows[-1]["env_steps"] if rows else 0,
         "learner_updates": iteration,
+        "learner": spec.learner,
+        # How much the learner got: per second of this cell's training and per env step (the paper's ~2.2).
+        "learner_updates_per_s": iteration / rows[-1]["wall_s"] if rows and rows[-1]["wall_s"] > 0 else 0.0,
+        "updates_per_env_step": iteration / rows[-1]["env_steps"] if rows and rows[-1]["env_steps"] else 0.0,
         "train_wall_s": rows[-1]["wall_s"] if rows else 0.0,
         "loop_hz": (rows[-1]["env_steps"] / rows[-1]["wall_s"]) if rows and rows[-1]["wall_s"] > 0 else 0.0,
         "final10_successes": sum(r["autonomous_success"] for r in final),

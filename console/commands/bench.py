@@ -19,6 +19,11 @@ BENCHMARKS = (
     ("locate", "console.commands.bench_locate", "how precisely the critics' inputs place the task's objects"),
     ("follow", "console.commands.bench_follow", "does the policy's end effector follow the objects' layout"),
     ("takeovers", "console.commands.bench_takeovers", "would the simulated human take over the policy's own successes"),
+    (
+        "learner-process",
+        "console.commands.bench_learner_process",
+        "the learner beside a 10 Hz loop (process or thread) against alone; publication, shipping, restart",
+    ),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
 )
 

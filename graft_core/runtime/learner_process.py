@@ -87,6 +87,12 @@ class LearnerProcess:
         self.state = "idle"  # idle, starting, running, restarting, failed, stopped
         self.restarts = 0
         self.restart_seconds: list[float] = []  # death noticed -> new learner built and running
+        # Measured costs of the boundary (recent values): the actor's side packing and queueing a finished
+        # episode, and a weight snapshot's trip from the learner's publish to this side's publisher.
+        self.ship_ms: collections.deque[float] = collections.deque(maxlen=1000)
+        self._outbox: queue.Queue = queue.Queue()  # finished episodes waiting for the shipper thread
+        self._shipper = threading.Thread(target=self._ship, name="graft-episode-shipper", daemon=True)
+        self.publish_ms: collections.deque[float] = collections.deque(maxlen=1000)
         self.last_error: str | None = None
         self._error: BaseException | None = None
         self._failed_starts = 0
@@ -122,6 +128,7 @@ class LearnerProcess:
         with self._lock:
             self._spawn_locked()
         self._supervisor.start()
+        self._shipper.start()
         if self.checkpoint_path.exists():  # a resumed run's actor starts from the checkpoint's weights
             self._started.wait(START_TIMEOUT_S)
 
@@ -129,6 +136,9 @@ class LearnerProcess:
         if self._stopping.is_set():
             return
         self._stopping.set()
+        if self._shipper.is_alive():  # every finished episode reaches the learner before it stops
+            self._outbox.put(None)
+            self._shipper.join(timeout)
         with self._lock:
             if self._commands is not None and self.is_alive():
                 self._commands.put(("stop", save and self._error is None))
@@ -153,17 +163,33 @@ class LearnerProcess:
         self._paused = False
 
     def add_episode(self, index: int, record: EpisodeRecord) -> None:
-        packed = pack_episode(record)
-        with self._lock:
-            self._episodes = max(self._episodes, index + 1)
-            if self._commands is not None:
-                self._commands.put(("episode", index, packed))
+        """Queued for the shipper thread, which packs and sends it: the control loop does not wait."""
+        self._outbox.put(("episode", index, record))
+
+    def _ship(self) -> None:
+        """The shipper thread: finished episodes (each packed into shared memory) and the checkpoint requests
+        that follow them, to the learner in order."""
+        while True:
+            item = self._outbox.get()
+            if item is None:
+                return
+            if item[0] != "episode":
+                self._send(item)
+                continue
+            _, index, record = item
+            start = time.perf_counter()
+            packed = pack_episode(record)
+            with self._lock:
+                self._episodes = max(self._episodes, index + 1)
+                if self._commands is not None:
+                    self._commands.put(("episode", index, packed))
+            self.ship_ms.append((time.perf_counter() - start) * 1e3)
 
     def set_proposals(self, updates: dict[FrameKey, ProposalMasks]) -> None:
         self._send(("proposals", {k: (np.asarray(m.masks), np.asarray(m.valid)) for k, m in updates.items()}))
 
     def checkpoint(self) -> None:
-        self._send(("checkpoint",))
+        self._outbox.put(("checkpoint",))  # behind the episodes waiting to be shipped
 
     def stats(self) -> dict:
         stats = dict(self._stats)
@@ -255,8 +281,9 @@ class LearnerProcess:
     def _handle(self, event: tuple) -> None:
         kind = event[0]
         if kind == "weights":
-            _, version, state = event
+            _, version, state, sent_at = event
             self.publisher.publish(state, version)
+            self.publish_ms.append((time.monotonic() - sent_at) * 1e3)
         elif kind == "stats":
             self._stats = event[1]
         elif kind == "started":
@@ -276,7 +303,8 @@ class _QueuePublisher:
         self.events = events
 
     def publish(self, state: dict, version: int) -> None:
-        self.events.put(("weights", version, shared_state(state)))
+        sent_at = time.monotonic()  # CLOCK_MONOTONIC is one clock for every process of the machine
+        self.events.put(("weights", version, shared_state(state), sent_at))
 
     def latest(self, newer_than: int = -1):
         return None

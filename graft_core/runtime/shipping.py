@@ -20,9 +20,8 @@ from graft_core.types import EpisodeRecord, ProposalMasks
 def pack_episode(record: EpisodeRecord) -> dict:
     """An EpisodeRecord as tensors (shared memory once queued) plus its small fields."""
     observations = record.observations
-    views = list(observations[0]["images"])
-    images = {v: torch.from_numpy(np.stack([o["images"][v] for o in observations])) for v in views}  # (T+1, H, W, 3)
-    states = torch.from_numpy(np.stack([np.asarray(o["state"], np.float32).reshape(-1) for o in observations]))
+    images = {v: _shared_stack([o["images"][v] for o in observations]) for v in observations[0]["images"]}
+    states = _shared_stack([np.asarray(o["state"], np.float32).reshape(-1) for o in observations])  # (T+1, 8)
     instructions = [str(o["instruction"]) for o in observations]
     small = {
         f.name: getattr(record, f.name)
@@ -30,12 +29,22 @@ def pack_episode(record: EpisodeRecord) -> dict:
         if f.name not in ("observations", "proposals")
     }
     return {
-        "images": {v: t.share_memory_() for v, t in images.items()},
-        "states": states.share_memory_(),
+        "images": images,  # view -> (T+1, H, W, 3) uint8
+        "states": states,
         "instructions": instructions,
         "proposals": {t: (m.masks, m.valid) for t, m in record.proposals.items()},
         **small,
     }
+
+
+def _shared_stack(rows: list[np.ndarray]) -> Tensor:
+    """rows stacked into one tensor allocated in shared memory (one copy)."""
+    first = np.asarray(rows[0])
+    out = torch.empty((len(rows), *first.shape), dtype=torch.from_numpy(first[:0].copy()).dtype).share_memory_()
+    view = out.numpy()
+    for i, row in enumerate(rows):
+        view[i] = row
+    return out
 
 
 def unpack_episode(packed: dict) -> EpisodeRecord:
