@@ -17,9 +17,10 @@ from pathlib import Path
 
 import sim
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior, prior_identity
-from graft_core.config import RunConfig, method_config
+from graft_core.config import ModelConfig, RunConfig, method_config
 from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
+from graft_core.overrides import apply_overrides
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import FirstOf, OverrideChannel, SimulatedHuman
@@ -73,11 +74,19 @@ class Run:
     config: RunConfig
 
 
-def run_config_for(spec: RunSpec) -> RunConfig:
+PRIOR_FIXED = ("prefix", "anchors", "expert")  # model sections the prior's weights fix
+
+
+def run_config_for(spec: RunSpec, prior_model: ModelConfig | None = None) -> RunConfig:
+    """The run's config: its method's preset, its seed, its overrides at any depth (checked, naming a bad
+    setting), on the prior's model when given (where only the critics, which the prior has not, may change)."""
     cfg = dataclasses.replace(method_config(spec.method), seed=spec.seed)
-    for section, values in spec.overrides.items():
-        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
-    return cfg
+    fixed = [f"model.{k}" for k in spec.overrides.get("model", {}) if k in PRIOR_FIXED]
+    if fixed:
+        raise ValueError(f"{', '.join(fixed)} are the prior's architecture; set them when pretraining it")
+    if prior_model is not None:
+        cfg = dataclasses.replace(cfg, model=prior_model)
+    return apply_overrides(cfg, spec.overrides)
 
 
 def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: int) -> list:
@@ -156,7 +165,7 @@ def build_learner(spec: RunSpec, run_dir: Path, budget_steps: int | None, start:
     the caller)."""
     run_dir = Path(run_dir)
     policy = policy_from_prior(spec.prior_dir, spec.method)
-    cfg = dataclasses.replace(run_config_for(spec), model=policy.cfg)
+    cfg = run_config_for(spec, policy.cfg)
     episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
     if errors:
         raise RuntimeError("unreadable episode logs: " + "; ".join(str(e) for e in errors))
@@ -205,9 +214,9 @@ def build_run(spec: RunSpec, run_dir: Path, budget_steps: int | None = None) -> 
     else:
         spec_path.write_text(json.dumps(dataclasses.asdict(spec), indent=2))
     check_prior(run_dir, spec.prior_dir)
-    cfg = run_config_for(spec)
+    run_config_for(spec)  # a bad setting is refused before the prior is loaded
     policy = policy_from_prior(spec.prior_dir, spec.method)
-    cfg = dataclasses.replace(cfg, model=policy.cfg)
+    cfg = run_config_for(spec, policy.cfg)
     image_size = policy.cfg.prefix.image_size
     env = sim.make(spec.task, image_size=image_size, patch_size=policy.cfg.prefix.patch_size)
 

@@ -78,13 +78,13 @@ def run(args: argparse.Namespace) -> int:
     spec = RunSpec(**json.loads(spec_path.read_text()))
     if args.overrides:
         from console.commands.train import parse_overrides
+        from graft_core.overrides import merged
 
-        merged = {section: dict(values) for section, values in spec.overrides.items()}
-        for section, values in parse_overrides(args.overrides, "graft bench critic").items():
-            merged.setdefault(section, {}).update(values)
-        spec = dataclasses.replace(spec, overrides=merged)
+        spec = dataclasses.replace(
+            spec, overrides=merged(spec.overrides, parse_overrides(args.overrides, "graft bench critic"))
+        )
     policy = trained_policy(args.run)[0] if args.policy == "trained" else policy_from_prior(spec.prior_dir, spec.method)
-    cfg = dataclasses.replace(run_config_for(spec), model=policy.cfg)
+    cfg = run_config_for(spec, policy.cfg)
     episodes, errors = load_episodes(args.run / "episodes")
     for error in errors:  # a probe may go on without an unreadable episode; a resume may not
         print(f"skipped: {error}")

@@ -82,7 +82,7 @@ def run_settings(overrides_json: str, items: list[str]) -> dict[str, dict]:
         overrides = json.loads(overrides_json)
     except json.JSONDecodeError as err:
         raise SystemExit(f"graft console: --overrides is not JSON ({err})") from None
+    from graft_core.overrides import merged
+
     overrides = checked_overrides(overrides, "graft console")
-    for section, values in parse_overrides(items, "graft console").items():
-        overrides.setdefault(section, {}).update(values)
-    return overrides
+    return merged(overrides, parse_overrides(items, "graft console"))

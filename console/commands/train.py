@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import typing
 from pathlib import Path
 
 from graft_core.config import METHODS
@@ -47,46 +46,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def parse_overrides(items: list[str], command: str = "graft train") -> dict[str, dict]:
-    """["learner.lambda_q=0.1", ...] -> {"learner": {"lambda_q": 0.1}}, checked against the run config."""
-    overrides: dict[str, dict] = {}
+def parse_overrides(items: list[str], command: str = "graft train") -> dict:
+    """["learner.lambda_q=0.1", "model.critic.hidden=512", ...] -> the nested overrides
+    {"learner": {"lambda_q": 0.1}, "model": {"critic": {"hidden": 512}}}, checked against the run config.
+    A value is read as JSON where it parses (numbers, true/false, null, lists), else as a string."""
+    from graft_core.overrides import nested
+
+    dotted = {}
     for item in items:
         name, sep, text = item.partition("=")
-        section, dot, key = name.partition(".")
-        if not sep or not dot or not section or not key:
-            raise SystemExit(f"{command}: --set wants SECTION.KEY=VALUE, got {item!r}")
+        if not sep or not name:
+            raise SystemExit(f"{command}: --set wants NAME=VALUE (NAME as SECTION.KEY, any depth), got {item!r}")
         try:
-            value = json.loads(text)
+            dotted[name] = json.loads(text)
         except json.JSONDecodeError:
-            value = text
-        overrides.setdefault(section, {})[key] = value
+            dotted[name] = text
+    try:
+        overrides = nested(dotted)
+    except ValueError as err:
+        raise SystemExit(f"{command}: {err}") from None
     return checked_overrides(overrides, command)
 
 
-def checked_overrides(overrides: dict, command: str = "graft train") -> dict[str, dict]:
-    """`overrides` ({section: {key: value}}) with ints widened to floats where a float is wanted; an unknown
-    setting, a value of the wrong type or outside a setting's choices ends the command with its name."""
+def checked_overrides(overrides: dict, command: str = "graft train") -> dict:
+    """`overrides` as the run config takes them (ints widened to floats where a float is wanted); an unknown
+    setting, a value of the wrong type or outside a setting's choices ends the command, naming it."""
     from console.run_factory import RunSpec, run_config_for
+    from graft_core.overrides import checked_overrides as checked
 
-    if not isinstance(overrides, dict) or not all(isinstance(v, dict) for v in overrides.values()):
-        raise SystemExit(f"{command}: run settings are {{section: {{key: value}}}}, got {overrides!r}")
     try:
-        run_config_for(RunSpec(overrides=overrides))
-    except (AttributeError, TypeError) as err:
-        raise SystemExit(f"{command}: unknown setting in {overrides}: {err}") from None
-    defaults = run_config_for(RunSpec())
-    for section, values in overrides.items():
-        hints = typing.get_type_hints(type(getattr(defaults, section)))
-        for key, got in values.items():
-            want = type(getattr(getattr(defaults, section), key))
-            choices = typing.get_args(hints[key]) if typing.get_origin(hints[key]) is typing.Literal else ()
-            if want is float and type(got) is int:
-                values[key] = float(got)
-            elif type(got) is not want:
-                raise SystemExit(f"{command}: setting {section}.{key} wants a {want.__name__}, got {got!r}")
-            if choices and got not in choices:
-                raise SystemExit(f"{command}: setting {section}.{key} is one of {list(choices)}, got {got!r}")
-    return overrides
+        checked_values = checked(run_config_for(RunSpec()), overrides)
+        run_config_for(RunSpec(overrides=checked_values))  # the rules a run adds (the prior fixes the model)
+    except ValueError as err:
+        raise SystemExit(f"{command}: {err}") from None
+    return checked_values
 
 
 # Flags that define a run, with their defaults: a resumed run takes these from its run.json, so giving one is refused.

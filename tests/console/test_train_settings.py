@@ -16,11 +16,23 @@ def test_settings_parse_into_run_overrides_with_their_types():
     assert cfg.learner.q_warmup == 300 and cfg.replay.takeover_ends_attempt and cfg.method == "rl-cp"
 
 
+def test_a_nested_setting_reaches_its_field_at_any_depth():
+    overrides = parse_overrides(["model.critic.hidden=512", "model.critic.polyak_tau=1", "seed=3"])
+    assert overrides == {"model": {"critic": {"hidden": 512, "polyak_tau": 1.0}}, "seed": 3}
+    cfg = run_config_for(RunSpec(overrides=overrides))
+    assert cfg.model.critic.hidden == 512 and cfg.model.critic.polyak_tau == 1.0 and cfg.seed == 3
+    assert cfg.model.expert == run_config_for(RunSpec()).model.expert  # nothing else moved
+
+
 @pytest.mark.parametrize(
     ("item", "message"),
     [
-        ("lambda_q=1", "SECTION.KEY=VALUE"),
-        ("learner.lambda_q", "SECTION.KEY=VALUE"),
+        ("lambda_q=1", "unknown setting 'lambda_q'"),
+        ("learner.lambda_q", "NAME=VALUE"),
+        ("learner..lambda_q=1", "SECTION.NAME"),
+        ("model.expert.nope=1", "unknown setting 'model.expert.nope'"),
+        ("model.expert.width=64", "the prior's architecture"),
+        ("model.critic=1", "model.critic is a section"),
         ("learner.nope=1", "unknown setting"),
         ("nosection.x=1", "unknown setting"),
         ("learner.lambda_q=abc", "wants a float"),
@@ -81,7 +93,7 @@ def test_console_run_settings_merge_json_and_set_and_are_checked_at_launch():
     for overrides, items, message in (
         ("{", [], "--overrides is not JSON"),
         ('{"learner": {"nope": 1}}', [], "graft console: unknown setting"),
-        ('{"learner": 3}', [], r"run settings are \{section"),
+        ('{"learner": 3}', [], "learner is a section of settings"),
         ("{}", ["replay.recorded_demo_share=lots"], "graft console: setting replay.recorded_demo_share wants a float"),
     ):
         with pytest.raises(SystemExit, match=message):
