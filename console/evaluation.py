@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import sim
-from console.run_factory import task_execute_steps
 from graft_core.model.policy import GraftPolicy
 from graft_core.runtime.actor import ChunkActor
 
@@ -60,7 +59,7 @@ def evaluate(
     cfg = policy.cfg.prefix
     env = sim.make(task, image_size=cfg.image_size, patch_size=cfg.patch_size)
     if execute_steps is None:
-        execute_steps = task_execute_steps(task)
+        execute_steps = sim.TASKS[task].execute_steps
     actor = make_actor(execute_steps) if make_actor is not None else ChunkActor(policy, execute_steps, seed=seed)
     views = list(cfg.views)
     result = EvalResult(task=task, episodes=episodes, successes=0)

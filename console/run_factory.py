@@ -31,15 +31,7 @@ from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics, read_metrics
 from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
 from graft_core.types import EpisodeRecord
 
-# Actions executed per chunk before replanning: the paper's pipette task replans every three.
-EXECUTE_STEPS = {"pipette_tip_attach": 3}
-DEFAULT_EXECUTE_STEPS = 10
 DEFAULT_TASK = "centrifuge_tube_load"
-
-
-def task_execute_steps(task: str) -> int:
-    """e: how many actions of each chunk the task's actor executes before it replans."""
-    return EXECUTE_STEPS.get(task, DEFAULT_EXECUTE_STEPS)
 
 
 @dataclass(frozen=True)
@@ -227,7 +219,7 @@ def build_run(spec: RunSpec, run_dir: Path, budget_steps: int | None = None) -> 
     logged_version = max((int(r["policy_version"]) for r in rows), default=0)
     learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)  # before the
     # actor takes `policy`: a thread's learner trains its own copy
-    actor = ChunkActor(policy, task_execute_steps(spec.task), seed=spec.seed)
+    actor = ChunkActor(policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed)
     channel = OverrideChannel()
     human = None
     if spec.simulated_human:

@@ -8,10 +8,11 @@ import math
 import statistics
 from pathlib import Path
 
+import sim
 from console.success_bench import PAPER_FINAL10, SuccessBenchConfig, cell_dir
 from graft_core.runtime.metrics import read_metrics
 
-SHORT = {"petri_dish_delid": "PD", "centrifuge_tube_load": "CT", "liquid_transfer": "PL", "pipette_tip_attach": "PT"}
+SHORT = {name: task.short_name for name, task in sim.TASKS.items()}  # the tables' column names
 # Two-sided 95% Student-t quantiles by degrees of freedom (n - 1).
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 

@@ -67,6 +67,11 @@ class LabTask(gym.Env):
     # Raised whenever a change alters what an episode can do or how it is judged (success, failure,
     # recoverable()), so results made under another version are not mixed with this one's.
     version = 1
+    # The task's facts beside its physics, so a new task touches its own file and the registry only:
+    short_name = ""  # the tables' column name (the paper's PD, CT, PL, PT)
+    execute_steps = 10  # e: actions of each chunk the actor executes before it replans
+    snapshot_steps = 0  # expert steps into an episode where every part is in view (`graft sim snapshot`)
+    expert = ""  # "module:Class" of the task's scripted expert (imported when asked for)
     tool = "gripper"
     default_max_steps = 200
     takeover_margin_steps = 60  # see late()

@@ -23,7 +23,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sim
     from console.follow_probe import gains_over_time, record_traces
-    from console.run_factory import task_execute_steps
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
     from graft_core.config import PrefixConfig
     from graft_core.runtime.actor import ChunkActor
@@ -41,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
         prior = args.prior or DEFAULT_PRIOR_DIR
         policy = policy_from_prior(prior, method=args.method).eval()
         cfg, who = policy.cfg.prefix, f"{args.method} from {args.prior or 'the shipped prior'}"
-        actor = ChunkActor(policy, task_execute_steps(args.task), seed=FIRST_SEED)
+        actor = ChunkActor(policy, sim.TASKS[args.task].execute_steps, seed=FIRST_SEED)
 
         def make_act(env):
             actor.reset()

@@ -30,15 +30,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     snap.set_defaults(handler=run_snapshot)
 
 
-# Steps into an expert episode where the task's parts are all in view (fingers near the object).
-DEFAULT_EXPERT_STEPS = {
-    "petri_dish_delid": 20,
-    "centrifuge_tube_load": 50,
-    "liquid_transfer": 24,
-    "pipette_tip_attach": 18,
-}
-
-
 def run_snapshot(args: argparse.Namespace) -> int:
     from PIL import Image
 
@@ -49,7 +40,7 @@ def run_snapshot(args: argparse.Namespace) -> int:
     env = sim.make(args.task, image_size=args.image_size)
     obs, _ = env.reset(seed=args.seed)
     expert = sim.make_expert(env)
-    for _ in range(args.expert_steps if args.expert_steps is not None else DEFAULT_EXPERT_STEPS.get(args.task, 0)):
+    for _ in range(args.expert_steps if args.expert_steps is not None else sim.TASKS[args.task].snapshot_steps):
         obs, _, terminated, truncated, _ = env.step(expert.act(obs))
         if terminated or truncated:
             break

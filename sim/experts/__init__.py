@@ -2,26 +2,21 @@
 
 from __future__ import annotations
 
+import importlib
+
 import gymnasium as gym
 
 from sim.experts.base import ScriptedExpert
 
 
 def make_expert(env: gym.Env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
-    """The scripted expert of `env`'s task. `noise` is the relative std of Gaussian noise on its motions."""
-    from sim.experts.centrifuge_tube_load import CentrifugeTubeLoadExpert
-    from sim.experts.liquid_transfer import LiquidTransferExpert
-    from sim.experts.petri_dish_delid import PetriDishDelidExpert
-    from sim.experts.pipette_tip_attach import PipetteTipAttachExpert
-
-    experts = {
-        "petri_dish_delid": PetriDishDelidExpert,
-        "centrifuge_tube_load": CentrifugeTubeLoadExpert,
-        "liquid_transfer": LiquidTransferExpert,
-        "pipette_tip_attach": PipetteTipAttachExpert,
-    }
+    """The scripted expert of `env`'s task (its `expert` fact). `noise` is the relative std of Gaussian noise
+    on its motions."""
     task = env.unwrapped
-    return experts[task.name](task, noise=noise, seed=seed)
+    module, _, name = task.expert.partition(":")
+    if not module or not name:
+        raise ValueError(f"task {task.name!r} names no scripted expert")
+    return getattr(importlib.import_module(module), name)(task, noise=noise, seed=seed)
 
 
 __all__ = ["ScriptedExpert", "make_expert"]

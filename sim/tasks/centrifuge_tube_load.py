@@ -33,6 +33,9 @@ class CentrifugeTubeLoad(LabTask):
     """
 
     name = "centrifuge_tube_load"
+    short_name = "CT"
+    snapshot_steps = 50
+    expert = "sim.experts.centrifuge_tube_load:CentrifugeTubeLoadExpert"
     version = 2  # 2: in_trouble() spares a tube entering or resting over the slot; the jam count is a run
     instruction = "Pick up the centrifuge tube and load it into the marked slot of the rotor."
     tool = "gripper"

@@ -41,6 +41,9 @@ class LiquidTransfer(LabTask):
     """
 
     name = "liquid_transfer"
+    short_name = "PL"
+    snapshot_steps = 24
+    expert = "sim.experts.liquid_transfer:LiquidTransferExpert"
     instruction = "Transfer 100 uL of liquid from the reservoir into the marked well."
     tool = "pipette_tip"
     default_max_steps = 200

@@ -33,6 +33,9 @@ class PetriDishDelid(LabTask):
     """
 
     name = "petri_dish_delid"
+    short_name = "PD"
+    snapshot_steps = 20
+    expert = "sim.experts.petri_dish_delid:PetriDishDelidExpert"
     instruction = "Remove the lid from the Petri dish and hold it above the dish."
     tool = "gripper"
     default_max_steps = 150

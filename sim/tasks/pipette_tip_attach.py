@@ -37,6 +37,10 @@ class PipetteTipAttach(LabTask):
     """
 
     name = "pipette_tip_attach"
+    short_name = "PT"
+    execute_steps = 3  # the paper replans the pipette task every three actions
+    snapshot_steps = 18
+    expert = "sim.experts.pipette_tip_attach:PipetteTipAttachExpert"
     instruction = "Attach a pipette tip from the rack onto the pipette."
     tool = "pipette"
     default_max_steps = 150

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from console.run_factory import task_execute_steps
+import sim
 from graft_core.config import method_config
 
 METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
@@ -38,5 +38,5 @@ def test_grounding_and_anchors_use_the_papers_single_configuration():
 
 def test_execution_length_is_ten_but_three_on_the_pipette_task():
     for task in ("petri_dish_delid", "centrifuge_tube_load", "liquid_transfer"):
-        assert task_execute_steps(task) == 10
-    assert task_execute_steps("pipette_tip_attach") == 3
+        assert sim.TASKS[task].execute_steps == 10
+    assert sim.TASKS["pipette_tip_attach"].execute_steps == 3
