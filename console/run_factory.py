@@ -12,8 +12,10 @@ import dataclasses
 import functools
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import sim
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior, prior_identity
@@ -23,7 +25,7 @@ from graft_core.learner import Learner
 from graft_core.overrides import apply_overrides
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.runtime.actor import ChunkActor
-from graft_core.runtime.interventions import FirstOf, OverrideChannel, SimulatedHuman
+from graft_core.runtime.interventions import FirstOf, Intervener, OverrideChannel, SimulatedHuman
 from graft_core.runtime.learner_link import LearnerLink, restore_learner
 from graft_core.runtime.learner_process import LearnerProcess, LearnerStart
 from graft_core.runtime.learner_thread import LearnerThread
@@ -59,9 +61,9 @@ class RunSpec:
 class Run:
     spec: RunSpec
     run_dir: Path
-    env: sim.LabTask
+    env: sim.LabTask  # the task itself (the runtime may step it through a wrapper: the console's LiveEnv)
     runtime: AdaptationRuntime
-    channel: OverrideChannel
+    person: Intervener  # the person's action source: a plain OverrideChannel headless, the console's Teleop
     human: SimulatedHuman | None
     config: RunConfig
 
@@ -190,10 +192,18 @@ def check_prior(run_dir: Path, prior_dir: str | Path) -> None:
         )
 
 
-def build_run(spec: RunSpec, run_dir: Path, budget_steps: int | None = None) -> Run:
+def build_run(
+    spec: RunSpec,
+    run_dir: Path,
+    budget_steps: int | None = None,
+    wrap_env: Callable[[sim.LabTask, int], Any] | None = None,
+    person: Intervener | None = None,
+) -> Run:
     """Build (or, when run_dir already has episodes, resume) a run. Its learner goes on from the run's
     checkpoint if there is one, and publishes above every policy version a logged episode used.
-    `budget_steps` sizes the learner's prefix cache."""
+    `budget_steps` sizes the learner's prefix cache. `wrap_env(task, first_episode)` gives the environment
+    the runtime steps (the console's live one); `person` is the person's action source (default: a plain
+    override channel), which comes before the simulated human."""
     if spec.learner not in ("process", "thread"):
         raise ValueError(f'learner must be "process" or "thread", got {spec.learner!r}')
     run_dir = Path(run_dir)
@@ -220,14 +230,14 @@ def build_run(spec: RunSpec, run_dir: Path, budget_steps: int | None = None) -> 
     learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)  # before the
     # actor takes `policy`: a thread's learner trains its own copy
     actor = ChunkActor(policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed)
-    channel = OverrideChannel()
+    person = person if person is not None else OverrideChannel()
     human = None
     if spec.simulated_human:
         expert = sim.make_expert(env, noise=0.0, seed=spec.seed)
         human = SimulatedHuman(env.recoverable, expert.act)
-    intervener = FirstOf(channel, human) if human is not None else channel
+    intervener = FirstOf(person, human) if human is not None else person  # a person before the simulated human
     runtime = AdaptationRuntime(
-        env,
+        env if wrap_env is None else wrap_env(env, len(episodes)),
         actor,
         learner,
         run_dir,
@@ -240,7 +250,7 @@ def build_run(spec: RunSpec, run_dir: Path, budget_steps: int | None = None) -> 
     )
     for row in rows[-10:]:
         runtime.metrics.window.append(_outcome(row))
-    return Run(spec, run_dir, env, runtime, channel, human, cfg)
+    return Run(spec, run_dir, env, runtime, person, human, cfg)
 
 
 def make_learner_link(

@@ -32,7 +32,7 @@ from console.server.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.server.teleop import Teleop
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 from graft_core.config import METHODS
-from graft_core.runtime.interventions import FirstOf
+from graft_core.runtime.interventions import OverrideChannel
 
 RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 MAX_BUDGET_MIN = 24 * 60
@@ -196,21 +196,27 @@ class RunManager:
             learner=cfg.learner,
             overrides=cfg.overrides,
         )
-        # A name that was run before goes on from its learner checkpoint.
-        run = build_run(spec, run_dir, budget_steps=int(request.budget_minutes * 60 * (cfg.realtime_hz or 10.0)))
-        if cfg.max_episode_steps is not None:
-            run.env.max_steps = cfg.max_episode_steps
         period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None
-        live = LiveEnv(
-            run.env,
-            period,
-            first_episode=run.runtime.episode_index,
-            on_verdict=lambda episode, verdict, applied: self._record_verdict(run, episode, verdict, applied),
+        made: dict[str, LiveEnv] = {}
+
+        def live_env(task: sim.LabTask, first_episode: int) -> LiveEnv:
+            if cfg.max_episode_steps is not None:
+                task.max_steps = cfg.max_episode_steps
+            made["live"] = LiveEnv(
+                task,
+                period,
+                first_episode=first_episode,
+                on_verdict=lambda episode, verdict, applied: self._record_verdict(run_dir, episode, verdict, applied),
+            )
+            return made["live"]
+
+        teleop = Teleop(
+            OverrideChannel(), gripper_now=lambda: made["live"].gripper_command, on_expired=self._lease_expired
         )
-        teleop = Teleop(run.channel, gripper_now=lambda: live.gripper_command, on_expired=self._lease_expired)
-        run.runtime.env = live
-        # A person before the simulated human, exactly as the factory orders the plain channel.
-        run.runtime.intervener = FirstOf(teleop, run.human) if run.human is not None else teleop
+        # A name that was run before goes on from its learner checkpoint.
+        budget_steps = int(request.budget_minutes * 60 * (cfg.realtime_hz or 10.0))
+        run = build_run(spec, run_dir, budget_steps, wrap_env=live_env, person=teleop)
+        live = made["live"]
         with self._lock:
             self.live, self.teleop = live, teleop
         return run
@@ -272,7 +278,7 @@ class RunManager:
             raise RunError(str(err), 409) from err
         return {"episode": episode, "success": bool(success), "by": owner}
 
-    def _record_verdict(self, run: Run, episode: int, verdict: Verdict, applied: bool) -> None:
+    def _record_verdict(self, run_dir: Path, episode: int, verdict: Verdict, applied: bool) -> None:
         """Called by the environment's thread once the verdict was applied, or dropped with its episode."""
         record = {
             "episode": episode,
@@ -282,7 +288,7 @@ class RunManager:
             "wall_time": time.time(),
         }
         try:
-            with (run.run_dir / "verdicts.jsonl").open("a") as f:
+            with (Path(run_dir) / "verdicts.jsonl").open("a") as f:
                 f.write(json.dumps(record) + "\n")
         except OSError:  # the episode's own log records the verdict (judged_by); the run goes on
             traceback.print_exc()

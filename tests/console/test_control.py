@@ -89,7 +89,7 @@ def live_manager(tmp_path, task: FakeTask | None = None) -> tuple[RunManager, Li
         task or FakeTask(),
         None,
         first_episode=run.runtime.episode_index,
-        on_verdict=lambda episode, verdict, applied: manager._record_verdict(run, episode, verdict, applied),
+        on_verdict=lambda episode, verdict, applied: manager._record_verdict(run.run_dir, episode, verdict, applied),
     )
     live.reset(seed=0)
     teleop = Teleop(OverrideChannel(), gripper_now=lambda: live.gripper_command)
