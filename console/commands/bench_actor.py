@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from graft_core.bench.actor_bench import format_actor_table, run_actor_benchmark
+    from console.bench.actor_bench import format_actor_table, run_actor_benchmark
 
     result = run_actor_benchmark(args.repeats, args.threads)
     print(format_actor_table(result))

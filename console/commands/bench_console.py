@@ -65,7 +65,7 @@ def _free_port() -> int:
 
 def _prior(prior_dir: str | None, scratch: Path) -> tuple[str, str]:
     """(prior folder, what it is): the embedded prior when present, else random weights of the default size."""
-    from console.success_bench import portable_path
+    from console.bench.success import portable_path
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, PriorModel, save_prior
     from graft_core.config import method_config
 
@@ -114,7 +114,7 @@ class _Console:
         import httpx
         import uvicorn
 
-        from console.run_manager import ManagerConfig, RunManager
+        from console.live.run_manager import ManagerConfig, RunManager
         from console.server.app import create_app
         from console.server.settings import ServerSettings
 
@@ -196,7 +196,7 @@ def measure(args: argparse.Namespace) -> dict:
     finally:
         console.close()
     views = frames[0][1] if frames else 0
-    from console.success_bench import machine_summary
+    from console.bench.success import machine_summary
     from graft_core.checkpoint import prior_identity
 
     return {
@@ -436,7 +436,7 @@ def measure_clients(args: argparse.Namespace) -> dict:
             settings.append(_measure_setting(console, n, True, args.seconds))
     finally:
         console.close()
-    from console.success_bench import machine_summary
+    from console.bench.success import machine_summary
 
     return {
         "prior_note": console.prior_note,

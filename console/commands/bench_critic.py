@@ -2,10 +2,10 @@
 
 The replay is the run's demonstrations and its first `--episodes` online episodes, rebuilt from the
 logs under the run's own settings; the policy is the run's starting policy (the prior) or, with
-`--policy trained`, the one its learner checkpoint holds. See graft_core.bench.critic_probe.
+`--policy trained`, the one its learner checkpoint holds. See console.bench.critic_probe.
 With `--learn`, the learner's full iterations (the actor's objective on top of the trained critics)
 then continue on the same fixed replay and the policy is evaluated after each count
-(graft_core.bench.fixed_replay).
+(console.bench.fixed_replay).
 """
 
 from __future__ import annotations
@@ -65,9 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.run_factory import RunSpec, replay_from_logs, run_config_for
-    from console.training import trained_policy
-    from graft_core.bench.critic_probe import run_critic_probe
+    from console.bench.critic_probe import run_critic_probe
+    from console.run.factory import RunSpec, replay_from_logs, run_config_for
+    from console.run.training import trained_policy
     from graft_core.checkpoint import policy_from_prior
     from graft_core.episode_log import load_episodes
     from graft_core.learner import Learner
@@ -102,8 +102,8 @@ def run(args: argparse.Namespace) -> int:
 
 def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
     """Frozen evaluation of best-of-`candidates` under the trained critics, on `graft eval`'s seeds."""
-    from console.evaluation import evaluate
-    from graft_core.bench.critic_rerank import RerankingActor
+    from console.bench.critic_rerank import RerankingActor
+    from console.run.evaluation import evaluate
 
     result = evaluate(
         learner.policy, task, episodes, make_actor=lambda e: RerankingActor(learner, e, candidates, seed=1_000_000)
@@ -113,8 +113,8 @@ def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
 
 def learn_rows(learner, task: str, counts: list[int], episodes: int) -> list[dict]:
     """Frozen evaluations of the learner's policy after each count of full iterations on the fixed replay."""
-    from console.evaluation import evaluate
-    from graft_core.bench.fixed_replay import LOGGED, learn_on_fixed_replay
+    from console.bench.fixed_replay import LOGGED, learn_on_fixed_replay
+    from console.run.evaluation import evaluate
 
     def evaluate_policy(policy) -> dict:
         return evaluation_row(evaluate(policy, task, episodes), f"after {learner.iteration} learner iterations")

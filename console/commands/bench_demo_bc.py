@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.evaluation import evaluate
+    from console.run.evaluation import evaluate
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
     from graft_core.demo_finetune import DemoFinetuneConfig, DemoFinetuner
     from graft_core.episode_log import load_episodes

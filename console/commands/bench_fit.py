@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from graft_core.bench.fit_bench import format_fit_table, run_fit_benchmark, select_variants
+    from console.bench.fit_bench import format_fit_table, run_fit_benchmark, select_variants
     from graft_core.episode_log import load_episodes
 
     records, errors = load_episodes(args.demos)

@@ -1,4 +1,4 @@
-"""`graft bench follow`: does the policy's end effector follow the objects' layout (console.follow_probe)?"""
+"""`graft bench follow`: does the policy's end effector follow the objects' layout (console.bench.follow_probe)?"""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import sim
-    from console.follow_probe import gains_over_time, record_traces
+    from console.bench.follow_probe import gains_over_time, record_traces
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
     from graft_core.config import PrefixConfig
     from graft_core.runtime.actor import ChunkActor

@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from graft_core.bench.learner_bench import format_learner_table, run_learner_benchmark
+    from console.bench.learner_bench import format_learner_table, run_learner_benchmark
 
     def on_row(row) -> None:
         print(f"  done: {row.method} cache {row.cache}: {row.steady_steps_per_s:.3f} steady steps/s", flush=True)

@@ -59,8 +59,8 @@ def _percentile(values, q: float) -> float:
 
 
 def measure(args: argparse.Namespace) -> dict:
-    from console.run_factory import RunSpec, build_learner, build_run
-    from console.success_bench import machine_summary
+    from console.bench.success import machine_summary
+    from console.run.factory import RunSpec, build_learner, build_run
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
     from graft_core.runtime.learner_process import LearnerStart
 

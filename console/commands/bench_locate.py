@@ -1,7 +1,7 @@
 """`graft bench locate`: how precisely the critics' possible inputs place the task's objects.
 
 Episode-start frames of `--episodes` layouts (seeds clear of training and evaluation) go through the
-prior's frozen prefix; a held-out ridge probe (graft_core.bench.locate_probe) then predicts the objects'
+prior's frozen prefix; a held-out ridge probe (console.bench.locate_probe) then predicts the objects'
 planar offsets from the pooled context (what the critics read by default) and from every view's patch
 tokens (`learner.critic_input=view_tokens`).
 """
@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     import sim
-    from graft_core.bench.locate_probe import ridge_probe
+    from console.bench.locate_probe import ridge_probe
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
     from graft_core.model.obs import batch_from_observations
 

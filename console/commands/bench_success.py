@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.success_bench import SuccessBenchConfig, check_config, finished_cells, quick_config, run_all
-    from console.success_report import write_report
+    from console.bench.success import SuccessBenchConfig, check_config, finished_cells, quick_config, run_all
+    from console.bench.success_report import write_report
 
     if args.quick:
         cfg = quick_config(args.out or QUICK_OUT)

@@ -35,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import sim
+    from console.bench.takeover_probe import watch_expert_takeovers, watch_takeovers
     from console.commands.export_eval import policy_argument
-    from console.takeover_probe import watch_expert_takeovers, watch_takeovers
 
     if args.task not in sim.TASKS:
         raise SystemExit(f"graft bench takeovers: unknown task {args.task!r}; expected one of {sorted(sim.TASKS)}")

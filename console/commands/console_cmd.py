@@ -38,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from console.run_manager import ManagerConfig, RunManager, StartRequest
+    from console.live.run_manager import ManagerConfig, RunManager, StartRequest
     from console.server.app import create_app
     from console.server.settings import ServerSettings, is_loopback
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR

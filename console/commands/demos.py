@@ -6,7 +6,7 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from console.demo_recorder import DEFAULT_NOISE, PROPOSAL_MODES
+    from console.run.demos import DEFAULT_NOISE, PROPOSAL_MODES
 
     text = "record successful scripted-expert demonstrations (one MCAP log each, with proposal masks)"
     parser = subparsers.add_parser("demos", help=text, description=text + ". Ten per task is the adaptation set.")
@@ -40,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from console.demo_recorder import existing_demos, record_demos
+    from console.run.demos import existing_demos, record_demos
 
     already = min(len(existing_demos(args.out, args.task)), args.n)
     with tqdm(total=args.n, initial=already, desc=f"demos {args.task}", unit="demo") as bar:

@@ -46,7 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from console.training import trained_policy
+    from console.run.training import trained_policy
     from graft_core.deploy import export_policy
 
     policy, spec, iteration = trained_policy(args.run)
@@ -73,7 +73,7 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from console.evaluation import evaluate
+    from console.run.evaluation import evaluate
 
     if args.threads is not None:
         if args.threads < 1:
@@ -104,7 +104,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def _print_per_action_dim(rows: dict[str, object]) -> None:
     """A header of the action dimensions, then one row per (label, (A,) values)."""
-    from console.open_loop import ACTION_NAMES
+    from console.bench.open_loop import ACTION_NAMES
 
     print(f"{'':<18}" + "".join(f"{name:>9}" for name in ACTION_NAMES))
     for label, values in rows.items():
@@ -112,7 +112,7 @@ def _print_per_action_dim(rows: dict[str, object]) -> None:
 
 
 def run_open_loop(args: argparse.Namespace) -> int:
-    from console.open_loop import open_loop_fit
+    from console.bench.open_loop import open_loop_fit
 
     fit = open_loop_fit(
         policy_argument(args.policy, args.method), args.task, args.episodes, args.seed, args.randomize_range
@@ -124,7 +124,7 @@ def run_open_loop(args: argparse.Namespace) -> int:
 
 
 def run_state_probe(args: argparse.Namespace) -> int:
-    from console.state_probe import state_probe
+    from console.bench.state_probe import state_probe
     from graft_core.episode_log import load_episodes
 
     records, errors = load_episodes(args.demos)

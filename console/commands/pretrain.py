@@ -144,7 +144,7 @@ def record_pretraining_demos(
 ) -> list:
     from tqdm import tqdm
 
-    from console.demo_recorder import existing_demos, record_demos
+    from console.run.demos import existing_demos, record_demos
     from graft_core.episode_log import load_episodes
 
     records = []

@@ -23,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from console.prior_selection import export_selected, select_checkpoint
+    from console.run.prior_selection import export_selected, select_checkpoint
 
     tasks = resolve_tasks(args.tasks)
     if args.episodes < 1:

@@ -71,7 +71,7 @@ def parse_overrides(items: list[str], command: str = "graft train") -> dict:
 def checked_overrides(overrides: dict, command: str = "graft train") -> dict:
     """`overrides` as the run config takes them (ints widened to floats where a float is wanted); an unknown
     setting, a value of the wrong type or outside a setting's choices ends the command, naming it."""
-    from console.run_factory import RunSpec, run_config_for
+    from console.run.factory import RunSpec, run_config_for
     from graft_core.overrides import checked_overrides as checked
 
     try:
@@ -101,8 +101,8 @@ RUN_DEFINING = {
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.run_factory import DEFAULT_TASK, RunSpec
-    from console.training import Budget, open_run, train
+    from console.run.factory import DEFAULT_TASK, RunSpec
+    from console.run.training import Budget, open_run, train
 
     if args.realtime_hz is not None and args.realtime_hz <= 0:
         raise SystemExit(f"graft train: --realtime-hz must be above 0, got {args.realtime_hz}")

@@ -8,12 +8,12 @@ from fastapi import FastAPI
 from fastapi.responses import RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
-from console.run_manager import RunManager
+from console.live.camera_stream import CameraStream
+from console.live.run_manager import RunManager
 from console.server import errors, routes_control, routes_episodes, routes_masks, routes_rerun, routes_runs, streams
 from console.server.episodes import EpisodeCache
 from console.server.limits import BodySizeLimit
 from console.server.settings import ServerSettings
-from console.viewer.camera_stream import CameraStream
 
 
 def create_app(manager: RunManager, settings: ServerSettings, with_viewer: bool = True) -> FastAPI:

@@ -8,7 +8,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from console.run_factory import RunSpec, run_config_for
+from console.run.factory import RunSpec, run_config_for
 from graft_core.checkpoint import read_config
 from graft_core.episode_log import LoadedEpisode, list_episode_logs, load_summaries, read_episode
 

@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
-from console.run_manager import RunError
+from console.live.run_manager import RunError
 from console.server.episodes import NotFound
 from graft_core.episode_log import EpisodeLogError
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 
 import sim
-from console.run_manager import RunManager, StartRequest
+from console.live.run_manager import RunManager, StartRequest
 from console.server.auth import require_token
 from console.server.errors import GUARDED, WITH_BODY, responses
 from console.server.schemas import StartBody

@@ -14,7 +14,7 @@ from fastapi import Path
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 import sim
-from console.run_manager import MAX_BUDGET_MIN, RUN_NAME
+from console.live.run_manager import MAX_BUDGET_MIN, RUN_NAME
 from console.server.episodes import KINDS
 from graft_core.config import METHODS
 

@@ -13,9 +13,9 @@ import traceback
 
 import viser
 
-from console.run_manager import RunManager
+from console.live.camera_stream import CameraStream
+from console.live.run_manager import RunManager
 from console.viewer.camera_panel import CameraPanel, populate_camera_panel
-from console.viewer.camera_stream import CameraStream
 from console.viewer.curves_panel import populate_curves_panel
 from console.viewer.intervention_panel import InterventionPanel, populate_intervention_panel
 from console.viewer.origin_guard import guard_origin

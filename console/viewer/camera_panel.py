@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from console.viewer.camera_stream import CameraStream, OverlayFrame
-from console.viewer.overlay import anchor_colour_hex
+from console.live.camera_stream import CameraStream, OverlayFrame
+from console.live.overlay import anchor_colour_hex
 
 DISPLAY_SIZE = 256  # px: small camera images are enlarged (nearest) so patches stay crisp in the panel
 

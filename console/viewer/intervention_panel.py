@@ -14,7 +14,7 @@ import traceback
 import numpy as np
 import viser
 
-from console.run_manager import RunError, RunManager
+from console.live.run_manager import RunError, RunManager
 
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
 

@@ -11,7 +11,7 @@ import re
 import numpy as np
 import viser
 
-from console.server.live_env import LiveFrame
+from console.live.live_env import LiveFrame
 from console.viewer import geometry
 from sim import GeomPose
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import uvicorn
 
-from console.run_manager import RunError
+from console.live.run_manager import RunError
 from console.server.app import create_app
 from console.server.settings import ServerSettings
 from tests.console.helpers import tiny_manager, wait_for

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from console.run_manager import StartRequest
+from console.live.run_manager import StartRequest
 from graft_core.episode_log import read_episode
 from tests.browser.conftest import screenshot
 from tests.console.helpers import wait_for

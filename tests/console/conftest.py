@@ -7,7 +7,7 @@ import contextlib
 import pytest
 from fastapi.testclient import TestClient
 
-from console.run_manager import RunError, StartRequest
+from console.live.run_manager import RunError, StartRequest
 from console.server.app import create_app
 from console.server.settings import ServerSettings
 from tests.console.helpers import LOOPBACK, tiny_manager, wait_for, wait_running

@@ -7,8 +7,8 @@ import threading
 import time
 from pathlib import Path
 
-from console.run_manager import ManagerConfig, RunManager
-from console.server.live_env import LiveEnv
+from console.live.live_env import LiveEnv
+from console.live.run_manager import ManagerConfig, RunManager
 from graft_core.checkpoint import PriorModel, save_prior
 from tests.tiny_config import tiny_run_config
 

@@ -411,8 +411,8 @@ def test_runs_listing_skips_folders_it_cannot_serve(tmp_path, live):
 
 @pytest.mark.slow  # a live run (seconds)
 def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_from_it(tmp_path):
-    from console.run_manager import StartRequest
-    from console.training import trained_policy
+    from console.live.run_manager import StartRequest
+    from console.run.training import trained_policy
     from tests.console.helpers import wait_running
 
     manager = tiny_manager(tmp_path, realtime_hz=200.0)

@@ -29,7 +29,7 @@ import uvicorn  # noqa: E402
 from schemathesis import GenerationMode  # noqa: E402
 from schemathesis.config import SchemathesisConfig  # noqa: E402
 
-from console.run_manager import RunError, StartRequest  # noqa: E402
+from console.live.run_manager import RunError, StartRequest  # noqa: E402
 from console.server.app import create_app  # noqa: E402
 from console.server.settings import ServerSettings  # noqa: E402
 from tests.console.helpers import tiny_manager, wait_for, wait_running  # noqa: E402

@@ -11,13 +11,13 @@ from fastapi import FastAPI, HTTPException
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
 
-from console.run_manager import ManagerConfig, RunError, RunManager
+from console.live.live_env import EpisodeEnded, LiveEnv, Verdict
+from console.live.run_manager import ManagerConfig, RunError, RunManager
+from console.live.teleop import Teleop
 from console.server.episodes import MaskShape
 from console.server.limits import BodySizeLimit
-from console.server.live_env import EpisodeEnded, LiveEnv, Verdict
 from console.server.routes_masks import _check
 from console.server.schemas import FrameMasks
-from console.server.teleop import Teleop
 from console.viewer.intervention_panel import InterventionPanel
 from graft_core.runtime.interventions import OverrideChannel
 from tests.console.helpers import blocked_in_hold, wait_for

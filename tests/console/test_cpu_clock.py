@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from console.cpu_clock import SittingClock, read_cpu_counters
+from console.bench.cpu_clock import SittingClock, read_cpu_counters
 
 
 def _stat(path, user, idle, steal):

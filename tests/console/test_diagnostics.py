@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from console.state_probe import state_probe
+from console.bench.state_probe import state_probe
 from graft_core.synthetic import synthetic_episode
 from tests.tiny_config import tiny_run_config
 
@@ -44,7 +44,7 @@ def test_state_probe_needs_episodes_to_hold_out():
 
 @pytest.mark.slow
 def test_open_loop_fit_compares_chunks_with_the_expert():
-    from console.open_loop import open_loop_fit
+    from console.bench.open_loop import open_loop_fit
     from graft_core.model.policy import GraftPolicy
 
     policy = GraftPolicy(tiny_run_config("rl-cp").model).eval()

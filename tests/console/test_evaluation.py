@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import console.evaluation as evaluation
+import console.run.evaluation as evaluation
 from graft_core.model.policy import GraftPolicy
 from graft_core.runtime.actor import ChunkActor
 from tests.tiny_config import tiny_run_config

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from console.follow_probe import FollowTraces, follow_gains, gains_over_time, record_traces
+from console.bench.follow_probe import FollowTraces, follow_gains, gains_over_time, record_traces
 
 
 def test_a_tcp_that_follows_one_object_has_gain_one_on_it_and_zero_on_the_other():

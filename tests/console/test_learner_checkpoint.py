@@ -7,8 +7,8 @@ from types import SimpleNamespace
 
 import torch
 
-from console.run_factory import LEARNER_CHECKPOINT
-from console.training import newest_logged_version
+from console.run.factory import LEARNER_CHECKPOINT
+from console.run.training import newest_logged_version
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 from graft_core.replay.buffer import ReplayBuffers

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-import console.prior_selection as selection_module
-from console.evaluation import EvalResult
-from console.prior_selection import SELECTION_FILE, select_checkpoint
+import console.run.prior_selection as selection_module
+from console.run.evaluation import EvalResult
+from console.run.prior_selection import SELECTION_FILE, select_checkpoint
 
 # successes per (step, task) that the fake rollouts report
 SUCCESSES = {250: {"a": 1, "b": 0}, 500: {"a": 3, "b": 2}, 750: {"a": 2, "b": 3}}

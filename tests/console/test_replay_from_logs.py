@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from console.run_factory import RunSpec, build_run, replay_from_logs
+from console.run.factory import RunSpec, build_run, replay_from_logs
 from graft_core.episode_log import load_episodes
 from graft_core.replay.buffer import WindowBuffer
 from tests.console.helpers import OVERRIDES, tiny_prior

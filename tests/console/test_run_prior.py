@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from console.run_factory import PRIOR_FILE, check_prior
+from console.run.factory import PRIOR_FILE, check_prior
 from graft_core.checkpoint import prior_identity
 
 

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from console.cli import main
-from console.success_bench import (
+from console.bench.success import (
     SETTINGS_FILE,
     SuccessBenchConfig,
     cell_dir,
@@ -22,7 +21,7 @@ from console.success_bench import (
     prior_identity,
     run_cell,
 )
-from console.success_report import (
+from console.bench.success_report import (
     adaptation_table,
     compute_table,
     grounding_table,
@@ -30,6 +29,7 @@ from console.success_report import (
     mean_ci,
     write_report,
 )
+from console.cli import main
 
 
 def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates=300, hz=75.0):
@@ -106,7 +106,7 @@ def test_tables_report_each_method_from_its_cells(tmp_path):
 def test_a_cell_records_the_machine_it_ran_on():
     import os
 
-    from console.success_bench import machine_summary
+    from console.bench.success import machine_summary
     from graft_core.precision import bf16_autocast_is_fast
 
     machine = machine_summary()
@@ -344,7 +344,7 @@ def test_changed_settings_names_each_difference():
 
 
 def test_a_resumed_bench_reports_every_finished_cell_and_only_after_cells_it_trains(tmp_path, monkeypatch):
-    import console.success_bench as bench
+    import console.bench.success as bench
 
     cfg = SuccessBenchConfig(out_dir=tmp_path, methods=("rl-cp", "graft"), tasks=("liquid_transfer",), seeds=(0, 1))
     for method, seed in (("rl-cp", 0), ("graft", 1)):  # finished in an earlier sitting, one of them late in the grid

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from console.bench.takeover_probe import TakeoverWatch, longest_run, takeover_step, watch_expert_takeovers
 from console.cli import main
-from console.takeover_probe import TakeoverWatch, longest_run, takeover_step, watch_expert_takeovers
 
 
 def test_a_takeover_comes_at_the_end_of_the_first_long_enough_troubled_run():

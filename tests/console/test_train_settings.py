@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from console.commands.train import parse_overrides
-from console.run_factory import RunSpec, run_config_for
+from console.run.factory import RunSpec, run_config_for
 
 
 def test_settings_parse_into_run_overrides_with_their_types():
@@ -65,7 +65,7 @@ def test_resume_keeps_the_runs_own_settings_and_the_rate_must_be_positive(tmp_pa
 def test_a_shared_demonstrations_folder_gives_each_run_its_own_tasks_demonstrations(tmp_path):
     import numpy as np
 
-    from console.run_factory import task_demonstrations
+    from console.run.factory import task_demonstrations
     from graft_core.episode_log import episode_log_path, write_episode
     from graft_core.synthetic import synthetic_episode
     from tests.tiny_config import tiny_run_config

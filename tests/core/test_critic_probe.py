@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from graft_core.bench.critic_probe import measure, probe_set, run_critic_probe
+from console.bench.critic_probe import measure, probe_set, run_critic_probe
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 from graft_core.replay.buffer import ReplayBuffers
@@ -99,7 +99,7 @@ def test_probe_refuses_a_bad_schedule():
 
 
 def test_reranking_actor_runs_the_chunk_the_critics_value_most():
-    from graft_core.bench.critic_rerank import RerankingActor
+    from console.bench.critic_rerank import RerankingActor
     from graft_core.runtime.actor import ChunkActor
     from tests.core.toy_env import ToyReachEnv
 

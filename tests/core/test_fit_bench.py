@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from graft_core.bench.fit_bench import (
+from console.bench.fit_bench import (
     VARIANTS,
     first_windows,
     format_fit_table,

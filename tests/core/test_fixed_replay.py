@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from graft_core.bench.fixed_replay import learn_on_fixed_replay
+from console.bench.fixed_replay import learn_on_fixed_replay
 from tests.core.test_critic_probe import _learner
 
 

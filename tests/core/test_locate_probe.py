@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graft_core.bench.locate_probe import ridge_probe
+from console.bench.locate_probe import ridge_probe
 
 
 def test_a_linear_code_is_recovered_and_noise_is_not():

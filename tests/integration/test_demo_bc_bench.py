@@ -7,7 +7,7 @@ import json
 import pytest
 
 from console.cli import main
-from console.demo_recorder import record_demos
+from console.run.demos import record_demos
 
 pytestmark = pytest.mark.slow
 

@@ -7,7 +7,7 @@ import pytest
 
 import sim
 from console.cli import main
-from console.demo_recorder import record_demos
+from console.run.demos import record_demos
 from graft_core.episode_log import load_episodes, read_episode_summary
 
 pytestmark = pytest.mark.slow

@@ -24,7 +24,7 @@ TASK = "petri_dish_delid"
 
 @pytest.fixture(scope="module")
 def tiny_prior_and_demos(tmp_path_factory):
-    from console.demo_recorder import record_demos
+    from console.run.demos import record_demos
 
     root = tmp_path_factory.mktemp("assets")
     cfg = prior_config(tiny_run_config("graft").model)
@@ -158,7 +158,7 @@ def test_a_trained_run_exports_without_its_training_machinery_and_the_export_eva
     from safetensors import safe_open
 
     from console.cli import main
-    from console.training import trained_policy
+    from console.run.training import trained_policy
     from graft_core.checkpoint import policy_from_prior
     from graft_core.deploy import load_policy
 
@@ -197,7 +197,7 @@ def test_a_trained_run_exports_without_its_training_machinery_and_the_export_eva
 
 def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_demos, tmp_path):
     import sim
-    from console.success_bench import SETTINGS_FILE, SuccessBenchConfig, run_cell
+    from console.bench.success import SETTINGS_FILE, SuccessBenchConfig, run_cell
 
     prior, _ = tiny_prior_and_demos
     cfg = SuccessBenchConfig(out_dir=tmp_path, prior_dir=prior, budget_steps=200, eval_episodes=1)
@@ -221,7 +221,7 @@ def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_d
 def test_a_learner_killed_mid_run_is_restarted_with_nothing_lost_or_doubled(tiny_prior_and_demos, tmp_path):
     import threading
 
-    from console.run_factory import RunSpec, build_run, replay_from_logs
+    from console.run.factory import RunSpec, build_run, replay_from_logs
 
     prior, demos = tiny_prior_and_demos
     overrides = {"replay": {"batch_size": 8, "min_online_windows": 10}, "learner": {"publish_period": 2}}

@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 import sim
-from console.run_factory import Run, RunSpec, build_run
-from console.server.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
-from console.server.teleop import Teleop
+from console.live.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
+from console.live.teleop import Teleop
+from console.run.factory import Run, RunSpec, build_run
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 from graft_core.config import METHODS
 from graft_core.runtime.interventions import OverrideChannel

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from console.run_factory import LEARNER_CHECKPOINT, Run, RunSpec, build_run, check_prior
+from console.run.factory import LEARNER_CHECKPOINT, Run, RunSpec, build_run, check_prior
 from graft_core.checkpoint import policy_from_prior
 from graft_core.model.policy import GraftPolicy
 from graft_core.runtime.metrics import read_metrics

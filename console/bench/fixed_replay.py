@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from graft_core.bench.critic_probe import policy_chunks, probe_set
+from console.bench.critic_probe import policy_chunks, probe_set
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 

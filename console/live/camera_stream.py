@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from console.server.live_env import LiveFrame
-from console.viewer.overlay import paint_attention
+from console.live.live_env import LiveFrame
+from console.live.overlay import paint_attention
 from graft_core.runtime.actor import ChunkInfo
 
 

@@ -9,7 +9,7 @@ import statistics
 from pathlib import Path
 
 import sim
-from console.success_bench import PAPER_FINAL10, SuccessBenchConfig, cell_dir
+from console.bench.success import PAPER_FINAL10, SuccessBenchConfig, cell_dir
 from graft_core.runtime.metrics import read_metrics
 
 SHORT = {name: task.short_name for name, task in sim.TASKS.items()}  # the tables' column names

@@ -92,7 +92,7 @@ def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: in
             raise RuntimeError(
                 f"{demos_dir} holds {len(records)} demonstrations of {spec.task}, the run needs {spec.num_demos}"
             )
-        from console.demo_recorder import record_demos
+        from console.run.demos import record_demos
 
         record_demos(
             spec.task, spec.num_demos, demos_dir, seed=10_000 + spec.seed, image_size=image_size, patch_size=patch_size

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from console.evaluation import evaluate
+from console.run.evaluation import evaluate
 from graft_core.checkpoint import load_prior, policy_from_prior, read_config, save_prior
 from graft_core.pretrain import checkpoint_dirs
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from console.evaluation import evaluate
+from console.run.evaluation import evaluate
 from graft_core.model.policy import GraftPolicy
 
 

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import sim
-from console.cpu_clock import SittingClock
-from console.evaluation import evaluate
-from console.run_factory import RunSpec
-from console.training import Budget, open_run, train, trained_policy
+from console.bench.cpu_clock import SittingClock
+from console.run.evaluation import evaluate
+from console.run.factory import RunSpec
+from console.run.training import Budget, open_run, train, trained_policy
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_identity
 from graft_core.config import method_config
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
@@ -297,7 +297,7 @@ def machine_summary() -> dict:
 
 def _ensure_demos(cfg: SuccessBenchConfig, task: str) -> None:
     """The task's 10 demonstrations, recorded once and shared by every method and seed."""
-    from console.demo_recorder import record_demos
+    from console.run.demos import record_demos
     from graft_core.checkpoint import read_config
 
     prefix = read_config(cfg.prior_dir)["model"]["prefix"]

@@ -1,0 +1,1 @@
+"""The live run behind the console: its manager, the live environment, teleoperation, the camera stream."""

@@ -1,1 +1,0 @@
-"""Benchmarks that print the project's speed figures (never timed tests)."""
