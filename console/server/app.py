@@ -24,6 +24,7 @@ def create_app(manager: RunManager, settings: ServerSettings, with_viewer: bool 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         viewer = None
+        stream.start(manager)
         if with_viewer:
             from console.viewer.app import ConsoleViewer
 
@@ -38,6 +39,7 @@ def create_app(manager: RunManager, settings: ServerSettings, with_viewer: bool 
                 manager.stop(wait=30)
             if viewer is not None:
                 viewer.stop()
+            stream.stop()
 
     app = FastAPI(
         title="GRAFT lab console",

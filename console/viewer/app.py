@@ -1,7 +1,7 @@
 """The console's viser front end: one server, the scene, the panels, and the thread that feeds them.
 
-The feeder thread waits for each new control-step frame, paints the attention once (CameraStream),
-moves the scene nodes and the camera images; curves and status refresh once a second. It never
+The feeder thread waits for each newly painted control-step frame (CameraStream paints it, for the web
+stream too), moves the scene nodes and the camera images; curves and status refresh once a second. It never
 touches the simulation: everything comes from the LiveEnv snapshot.
 """
 
@@ -82,13 +82,13 @@ class ConsoleViewer:
             try:
                 if self.manager.live is not live:
                     live, last_seq = self.manager.live, 0
-                frame = None if live is None else live.wait_frame(last_seq, 0.2)
-                if frame is None and live is None:
+                overlay = None if live is None else self.stream.wait(last_seq, 0.2)
+                if overlay is None and live is None:
                     time.sleep(0.1)
-                if frame is not None:
-                    last_seq = frame.seq
+                if overlay is not None and overlay.frame is not None:
+                    last_seq = overlay.seq
                     frames += 1
-                    self._show(frame, frames)
+                    self._show(overlay, frames)
                 if time.monotonic() - last_slow >= SLOW_PERIOD_S:
                     last_slow = time.monotonic()
                     status = self.manager.status()
@@ -100,10 +100,9 @@ class ConsoleViewer:
                 traceback.print_exc()
                 time.sleep(0.5)
 
-    def _show(self, frame, frames: int) -> None:
-        run = self.manager.run
+    def _show(self, overlay, frames: int) -> None:
+        run, frame = self.manager.run, overlay.frame
         chunk = None if run is None else run.runtime.actor.last_chunk
-        overlay = self.stream.paint(frame, chunk)
         if self.cameras is None:
             views = tuple(overlay.images)
             size = next(iter(overlay.images.values())).shape[0]
