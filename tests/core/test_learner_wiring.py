@@ -271,3 +271,90 @@ def test_polyak_moves_the_targets_by_exactly_tau(entry):
     for t0, online, t1 in zip(before, online_after, learner.critic_target.parameters(), strict=True):
         torch.testing.assert_close(t1, t0 + TAU * (online - t0), atol=1e-6, rtol=0)
     assert all(not p.requires_grad for p in learner.critic_target.parameters())
+
+
+# ----- the actor update: eq. (actor_objective) trains the actor only; the head's loss sees the anchors -------
+def test_the_actor_update_leaves_the_critics_gradients_as_their_own_update_left_them():
+    cfg = wiring_config()
+    learner, _ = make_learner(cfg)
+    at_critic_step = []
+    critic_step = learner.critic_opt.step
+
+    def recording_step(*args, **kwargs):
+        at_critic_step.append([p.grad.clone() for p in learner.critic.parameters()])
+        return critic_step(*args, **kwargs)
+
+    learner.critic_opt.step = recording_step
+    trainable_before = learner.policy.trainable_state_dict()
+    stats = learner.step()
+    assert len(at_critic_step) == cfg.learner.critic_updates
+    # Q(s, pi(s)) sent no gradient into the critics: they hold what their last update's backward left.
+    for grad, param in zip(at_critic_step[-1], learner.critic.parameters(), strict=True):
+        assert torch.equal(param.grad, grad)
+    assert all(p.requires_grad for p in learner.critic.parameters())  # and they train again next iteration
+    after = learner.policy.trainable_state_dict()
+    assert any(not torch.equal(after[k], v) for k, v in trainable_before.items())
+    assert 0.0 <= stats.seconds < 600.0 and stats.iteration == 1
+
+
+def test_the_heads_generative_loss_reads_the_anchor_tokens_and_the_learners_noise(monkeypatch):
+    cfg = wiring_config()
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, lambda_gen=0.5))  # any weight > 0
+    learner, _ = make_learner(cfg)
+    sampled = Calls(monkeypatch, learner_module, "sample_balanced")
+    generative = Calls(monkeypatch, learner.policy.head, "generative_loss")
+    conditioned = Calls(monkeypatch, learner.policy, "condition")
+    metrics = learner.step().metrics
+    assert "cm/loss" in metrics and "actor/gen" in metrics
+    [(_, batch)] = sampled.calls
+    [((prefix, state, tokens, actions, generator), _)] = generative.calls
+    assert generator is learner.noise
+    assert torch.equal(actions, batch.actions)
+    torch.testing.assert_close(state, torch.as_tensor(learner.buffers.frames.states(batch.obs_keys)))
+    assert tokens is not None, "GRAFT's head is conditioned on its anchors"
+    # The anchors of s the actor update computed (and pi(s) used), not a second conditioning or none.
+    [((prefix_arg,), anchors)] = [c for c in conditioned.calls if c[0][0] is prefix]
+    assert tokens is anchors.tokens
+    torch.testing.assert_close(prefix.context, learner.prefix_source.get(batch.obs_keys).context, atol=1e-5, rtol=0)
+
+
+def test_q_value_is_the_critics_mean_at_the_standardised_state():
+    cfg = wiring_config()
+    learner, _ = make_learner(cfg)
+    keys = [w.obs_key for w in learner.buffers.online.windows()[:5]]
+    prefix = learner.prefix_source.get(keys)
+    state = torch.as_tensor(learner.buffers.frames.states(keys))
+    actions = torch.rand(5, cfg.model.expert.horizon, cfg.model.expert.action_dim) * 2 - 1
+    with torch.no_grad():
+        q = learner.q_value(prefix, state, actions)
+        expected = learner.critic(prefix.context, learner.policy.head.expert.state_norm(state), actions).mean(0)
+    assert q.shape == (5,)
+    torch.testing.assert_close(q, expected, atol=0, rtol=0)
+
+
+# ----- the grounding update: eq. (grounding_loss) on proposal-valid demo windows ----------------------------
+def test_the_grounding_update_scores_the_anchors_of_a_proposal_valid_demo_batch(monkeypatch):
+    cfg = tiny_run_config("graft")
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    for i in range(2):
+        buffers.add_demonstration(
+            synthetic_episode(f"d{i}", 12, cfg.model.prefix, rng, demonstration=True, proposal_every=3)
+        )
+    buffers.add_online_episode(synthetic_episode("o0", 12, cfg.model.prefix, rng))
+    learner = Learner(GraftPolicy(cfg.model), buffers, cfg)
+    sampled = Calls(monkeypatch, learner_module, "sample_proposal_demo")
+    scored = Calls(monkeypatch, losses, "grounding_loss")
+    conditioned = Calls(monkeypatch, learner.policy, "condition")
+    info = learner.grounding_update()
+    [((buffers_arg, batch_size, generator), batch)] = sampled.calls
+    assert buffers_arg is learner.buffers and batch_size == cfg.replay.batch_size
+    assert generator is learner.sampling  # the run's replay stream: reproducible from its seed
+    [((attention, masks, valid, gcfg, views), (loss, _))] = scored.calls
+    assert gcfg is cfg.grounding and views == learner.policy.prefix.views
+    assert torch.equal(masks, batch.masks) and torch.equal(valid, batch.mask_valid) and bool(valid.any())
+    [((prefix,), anchors)] = conditioned.calls
+    assert attention is anchors.attention  # the raw anchor attention of the batch's own frames
+    torch.testing.assert_close(prefix.context, learner.prefix_source.get(batch.obs_keys).context, atol=1e-5, rtol=0)
+    assert info["ground/total"] == pytest.approx(float(loss.detach()))
