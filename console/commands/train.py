@@ -36,6 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --realtime-hz, seconds of lost time the loop may make up by stepping back to back "
         "(the bench: 1; 0: every step at least a period after the last, as on a robot)",
     )
+    scale = parser.add_argument_group("several env workers (Ray, an optional extra: pip install -e '.[ray]')")
+    scale.add_argument(
+        "--backend", choices=("local", "ray"), default="local", help="local: one env, its learner process"
+    )
+    scale.add_argument("--workers", type=int, default=1, help="env workers feeding the one learner (--backend ray)")
+    scale.add_argument("--address", default=None, help="a Ray cluster to join (default: a loopback node of this run)")
     parser.add_argument(
         "--set",
         action="append",
@@ -110,7 +116,13 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"graft train: --catch-up-s must be 0 or more, got {args.catch_up_s}")
     if args.catch_up_s > 0 and args.realtime_hz is None:
         raise SystemExit("graft train: --catch-up-s paces a held loop; give --realtime-hz with it")
+    if args.workers < 1 or (args.workers > 1 and args.backend != "ray"):
+        raise SystemExit(f"graft train: --workers {args.workers} needs --backend ray (and at least 1 worker)")
+    if args.address is not None and args.backend != "ray":
+        raise SystemExit("graft train: --address joins a Ray cluster; give --backend ray with it")
     if args.resume is not None:
+        if args.backend == "ray":
+            raise SystemExit("graft train: a Ray run goes on when the same command is given again, not by --resume")
         given = [
             f"--{name.replace('_', '-')}" for name, default in RUN_DEFINING.items() if getattr(args, name) != default
         ]
@@ -142,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
         if args.prior is not None:
             spec_kwargs["prior_dir"] = str(args.prior)
         run_dir = args.run_dir or Path("runs") / f"{task}-{args.method}-s{args.seed}"
+        if args.backend == "ray":
+            return _train_on_ray(args, RunSpec(**spec_kwargs), run_dir)
         run_, budget = open_run(run_dir, RunSpec(**spec_kwargs), Budget(args.budget_steps, args.budget_minutes))
     start = time.monotonic()
     rows = train(run_, budget)
@@ -149,5 +163,34 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{len(rows)} episodes in {time.monotonic() - start:.0f} s; rolling success {metrics['rolling_success']:.2f}, "
         f"intervention rate {metrics['intervention_rate']:.2f}; logs in {run_.run_dir}"
+    )
+    return 0
+
+
+def _train_on_ray(args: argparse.Namespace, spec, run_dir: Path) -> int:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise SystemExit("graft train: --backend ray needs Ray: pip install -e '.[ray]'") from None
+    from console.run.ray_backend import train_on_ray
+
+    if args.budget_steps is None:
+        raise SystemExit("graft train: --backend ray takes its budget in env steps (--budget-steps)")
+    start = time.monotonic()
+
+    def progress(learner: dict, outcomes: dict, _actors) -> None:
+        iteration, episodes = int(learner.get("iteration", 0)), int(learner.get("episodes", 0))
+        print(f"learner iteration {iteration}, {episodes} episodes in replay", flush=True)
+
+    figures = train_on_ray(spec, run_dir, args.budget_steps, args.workers, args.address, on_progress=progress)
+    for worker in figures["workers"]:
+        print(
+            f"worker {worker['worker']}: "
+            + (worker.get("died") or f"{worker['episodes']} episodes, {worker['env_steps']} steps")
+        )
+    learner = figures["learner"]
+    print(
+        f"{int(learner.get('episodes', 0))} episodes from {args.workers} workers in {time.monotonic() - start:.0f} s; "
+        f"{int(learner.get('iteration', 0))} learner updates; logs in {run_dir}/workers"
     )
     return 0

@@ -198,14 +198,18 @@ def build_run(
     budget_steps: int | None = None,
     wrap_env: Callable[[sim.LabTask, int], Any] | None = None,
     person: Intervener | None = None,
+    learner: LearnerLink | None = None,
 ) -> Run:
     """Build (or, when run_dir already has episodes, resume) a run. Its learner goes on from the run's
     checkpoint if there is one, and publishes above every policy version a logged episode used.
     `budget_steps` sizes the learner's prefix cache. `wrap_env(task, first_episode)` gives the environment
     the runtime steps (the console's live one); `person` is the person's action source (default: a plain
-    override channel), which comes before the simulated human."""
-    if spec.learner not in ("process", "thread"):
-        raise ValueError(f'learner must be "process" or "thread", got {spec.learner!r}')
+    override channel), which comes before the simulated human. `learner` is a learner the caller made
+    (an env worker's link to a shared one); by default the run makes its own (`spec.learner`)."""
+    if spec.learner not in ("process", "thread", "ray"):
+        raise ValueError(f'learner must be "process", "thread" or "ray", got {spec.learner!r}')
+    if spec.learner == "ray" and learner is None:
+        raise ValueError('a "ray" run is an env worker: give it the link to its learner (console.run.ray_backend)')
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "run.json"
@@ -227,8 +231,8 @@ def build_run(
         raise RuntimeError("unreadable episode logs: " + "; ".join(str(e) for e in errors))
     rows = reconcile_metrics(run_dir / "metrics.jsonl", episodes)
     logged_version = max((int(r["policy_version"]) for r in rows), default=0)
-    learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)  # before the
-    # actor takes `policy`: a thread's learner trains its own copy
+    if learner is None:  # made before the actor takes `policy`: a thread's learner trains its own copy
+        learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)
     actor = ChunkActor(policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed)
     person = person if person is not None else OverrideChannel()
     human = None
