@@ -28,6 +28,7 @@ from console.run.factory import RunSpec
 from console.run.training import Budget, open_run, train, trained_policy
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_identity
 from graft_core.config import method_config
+from graft_core.recipes import RECIPES, apply_recipe
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
 METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
@@ -54,6 +55,7 @@ class SuccessBenchConfig:
     eval_episodes: int = 50
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
+    recipe: str = "paper"  # every cell of a folder under one recipe: its settings record it, and others are refused
 
     @property
     def robot_minutes(self) -> float:
@@ -78,10 +80,11 @@ SETTINGS_FILE = "settings.json"  # a cell's learning settings (and its task's ve
 TASK_VERSION_KEY = "task_version"
 
 
-def learning_settings(method: str) -> dict:
-    """The method's learning settings as a cell records them: learner, replay, grounding, cache, the critics'
-    architecture and the method name (not the seed, and not the rest of the model, which the prior fixes)."""
-    cfg = method_config(method)
+def learning_settings(method: str, recipe: str = "paper") -> dict:
+    """The method's learning settings under `recipe` as a cell records them: learner, replay, grounding, cache,
+    the recipe's name, the critics' architecture and the method name (not the seed, and not the rest of the
+    model, which the prior fixes)."""
+    cfg = apply_recipe(method_config(method), recipe)
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "seed")}
     return {**settings, "critic": dataclasses.asdict(cfg.model.critic)}
 
@@ -210,7 +213,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
     done = cell_file(cfg, task, method, seed)
-    prior, settings = prior_identity(cfg.prior_dir), learning_settings(method)
+    prior, settings = prior_identity(cfg.prior_dir), learning_settings(method, cfg.recipe)
     if done.exists():
         return checked_cell(done, prior, settings, cfg)
     clock = SittingClock()  # this sitting's wall time and CPU steal, training and evaluation together
@@ -228,6 +231,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     spec = RunSpec(
         task=task,
         method=method,
+        recipe=cfg.recipe,
         seed=seed,
         prior_dir=portable_path(cfg.prior_dir),
         demos_dir=portable_path(cfg.out_dir / "demos" / task),
@@ -319,6 +323,8 @@ def check_config(cfg: SuccessBenchConfig) -> None:
             raise ValueError(f"unknown or no {kind}s {unknown or list(given)}; choose from {list(known)}")
     if not cfg.seeds or cfg.budget_steps <= 0 or cfg.time_compression <= 0 or cfg.eval_episodes <= 0:
         raise ValueError("seeds, a positive budget, time compression and eval episode count are required")
+    if cfg.recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {cfg.recipe!r}; choose from {sorted(RECIPES)}")
     if cfg.catch_up_s < 0:
         raise ValueError(f"catch_up_s must be 0 or more, got {cfg.catch_up_s}")
 
@@ -332,7 +338,7 @@ def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
             for method in cfg.methods:
                 path = cell_file(cfg, task, method, seed)
                 if path.exists():
-                    cells.append(checked_cell(path, prior, learning_settings(method), cfg))
+                    cells.append(checked_cell(path, prior, learning_settings(method, cfg.recipe), cfg))
     return cells
 
 

@@ -32,6 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds of lost time the control loop may make up by stepping back to back (0: step-paced)",
     )
     parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument(
+        "--recipe",
+        default="paper",
+        help="the cells' RL recipe (paper: the committed Table 1's; stable: give it its own --out)",
+    )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table and curves")
 
 
@@ -49,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
             time_compression=args.time_compression,
             catch_up_s=args.catch_up_s,
             eval_episodes=args.eval_episodes,
+            recipe=args.recipe,
         )
         if args.tasks:
             cfg = dataclasses.replace(cfg, tasks=tuple(args.tasks))

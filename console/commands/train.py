@@ -8,12 +8,19 @@ import time
 from pathlib import Path
 
 from graft_core.config import METHODS
+from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train", help="adapt the pretrained prior online on a sim task (headless)")
     parser.add_argument("--task", default=None, help="sim task (default: centrifuge_tube_load)")
     parser.add_argument("--method", choices=sorted(METHODS), default="graft")
+    parser.add_argument(
+        "--recipe",
+        choices=sorted(RECIPES),
+        default=DEFAULT_RECIPE,
+        help="the RL recipe: stable (critic warm-up, ranking gate, bounded Q pull) or paper (eq. actor_objective)",
+    )
     budget = parser.add_argument_group("budget (at least one, unless resuming)")
     budget.add_argument("--budget-steps", type=int, default=None, help="env steps (27000 = 45 min at 10 Hz)")
     budget.add_argument("--budget-minutes", type=float, default=None, help="wall-clock minutes of this run")
@@ -92,6 +99,7 @@ def checked_overrides(overrides: dict, command: str = "graft train") -> dict:
 RUN_DEFINING = {
     "task": None,
     "method": "graft",
+    "recipe": DEFAULT_RECIPE,
     "seed": 0,
     "demos": None,
     "num_demos": 10,
@@ -140,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
         spec_kwargs = {
             "task": task,
             "method": args.method,
+            "recipe": args.recipe,
             "seed": args.seed,
             "simulated_human": not args.no_human,
             "updates_per_env_step": args.updates_per_step,

@@ -32,6 +32,7 @@ from console.live.teleop import Teleop
 from console.run.factory import Run, RunSpec, build_run
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 from graft_core.config import METHODS
+from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 from graft_core.runtime.interventions import OverrideChannel
 
 RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -64,6 +65,7 @@ class ManagerConfig:
 class StartRequest:
     task: str = "centrifuge_tube_load"
     method: str = "graft"
+    recipe: str = DEFAULT_RECIPE
     budget_minutes: float = 45.0
     simulated_human: bool = False
     name: str | None = None
@@ -148,6 +150,8 @@ class RunManager:
             raise RunError(f"unknown task {request.task!r}; expected one of {sorted(sim.TASKS)}", 422)
         if request.method not in METHODS:
             raise RunError(f"unknown method {request.method!r}; expected one of {sorted(METHODS)}", 422)
+        if request.recipe not in RECIPES:
+            raise RunError(f"unknown recipe {request.recipe!r}; expected one of {sorted(RECIPES)}", 422)
         if not 0 < request.budget_minutes <= MAX_BUDGET_MIN:
             raise RunError(f"budget_minutes must lie in (0, {MAX_BUDGET_MIN}], got {request.budget_minutes}", 422)
         if not Path(self.config.prior_dir, "config.json").is_file():
@@ -187,6 +191,7 @@ class RunManager:
         spec = RunSpec(
             task=request.task,
             method=request.method,
+            recipe=request.recipe,
             seed=request.seed,
             prior_dir=cfg.prior_dir,
             demos_dir=cfg.demos_dir,

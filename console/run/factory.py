@@ -23,6 +23,7 @@ from graft_core.config import ModelConfig, RunConfig, method_config
 from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
 from graft_core.overrides import apply_overrides
+from graft_core.recipes import RECIPES, apply_recipe
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.interventions import FirstOf, Intervener, OverrideChannel, SimulatedHuman
@@ -42,6 +43,9 @@ class RunSpec:
 
     task: str = DEFAULT_TASK
     method: str = "graft"
+    # The RL recipe (graft_core.recipes). "paper" here so a run folder from before recipes resumes as what it
+    # ran; new runs name theirs (graft train and the console default to "stable").
+    recipe: str = "paper"
     seed: int = 0
     prior_dir: str = str(DEFAULT_PRIOR_DIR)
     demos_dir: str | None = None  # MCAP demonstrations; None: the run records its own under run_dir/demos
@@ -74,12 +78,14 @@ PRIOR_FIXED = ("prefix", "anchors", "expert")  # model sections the prior's weig
 def run_config_for(spec: RunSpec, prior_model: ModelConfig | None = None) -> RunConfig:
     """The run's config: its method's preset, its seed, its overrides at any depth (checked, naming a bad
     setting), on the prior's model when given (where only the critics, which the prior has not, may change)."""
-    cfg = dataclasses.replace(method_config(spec.method), seed=spec.seed)
+    if spec.recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {spec.recipe!r}; expected one of {sorted(RECIPES)}")
+    cfg = apply_recipe(dataclasses.replace(method_config(spec.method), seed=spec.seed), spec.recipe)
     fixed = [f"model.{k}" for k in spec.overrides.get("model", {}) if k in PRIOR_FIXED]
     if fixed:
         raise ValueError(f"{', '.join(fixed)} are the prior's architecture; set them when pretraining it")
-    if prior_model is not None:
-        cfg = dataclasses.replace(cfg, model=prior_model)
+    if prior_model is not None:  # the prior's architecture, the run's critics (which the prior has not)
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(prior_model, critic=cfg.model.critic))
     return apply_overrides(cfg, spec.overrides)
 
 

@@ -17,6 +17,7 @@ import sim
 from console.live.run_manager import MAX_BUDGET_MIN, RUN_NAME
 from console.server.episodes import KINDS
 from graft_core.config import METHODS
+from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 
 # Path parameters of the episode routes. An unknown kind answers 404 (the schema lists the known ones).
 RunName = Annotated[str, Path(pattern=RUN_NAME.pattern, description="a run folder name (GET /api/runs)")]
@@ -45,6 +46,11 @@ class StartBody(BaseModel):
     )
     method: str = Field(
         "graft", description="rl-fm, rl-cp, graft-union or graft", json_schema_extra={"enum": list(METHODS)}
+    )
+    recipe: str = Field(
+        DEFAULT_RECIPE,
+        description="the RL recipe: stable (holds the prior while the critics learn) or paper (as written)",
+        json_schema_extra={"enum": sorted(RECIPES)},
     )
     budget_minutes: float = Field(45.0, gt=0, le=MAX_BUDGET_MIN, description="wall-clock budget of the run")
     simulated_human: bool = Field(False, description="let the scripted expert step in when recovery is unlikely")

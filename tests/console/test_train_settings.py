@@ -98,3 +98,19 @@ def test_console_run_settings_merge_json_and_set_and_are_checked_at_launch():
     ):
         with pytest.raises(SystemExit, match=message):
             run_settings(overrides, items)
+
+
+def test_a_run_records_its_recipe_and_keeps_the_recipes_critics_on_the_priors_model():
+    from graft_core.config import method_config
+
+    prior_model = method_config("graft").model  # a prior's model carries the paper's twin critics
+    cfg = run_config_for(RunSpec(recipe="stable"), prior_model)
+    assert cfg.recipe == "stable" and cfg.model.critic.num_critics == 10 and cfg.learner.critic_warmup == 500
+    assert cfg.model.expert == prior_model.expert
+    paper = run_config_for(RunSpec())  # a run folder from before recipes resumes as the paper's
+    assert paper.recipe == "paper" and paper.model.critic.num_critics == 2 and paper.learner.critic_warmup == 0
+    with pytest.raises(ValueError, match="unknown recipe 'gentle'"):
+        run_config_for(RunSpec(recipe="gentle"))
+    assert parse_overrides(["model.critic.num_critics=4"]) == {"model": {"critic": {"num_critics": 4}}}
+    tweaked = run_config_for(RunSpec(recipe="stable", overrides={"model": {"critic": {"num_critics": 4}}}), prior_model)
+    assert tweaked.model.critic.num_critics == 4 and tweaked.model.critic.target_subset == 2
