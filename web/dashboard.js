@@ -74,6 +74,9 @@ function renderStatus(s) {
     ["episode length", fmt(r.episode_length, 1)], ["policy version", fmt(s.policy_version, 0)],
     ["learning process", (l.state || "–") + (l.restarts ? " · restarted " + l.restarts + "x" : "")],
     ["learner steps/s", fmt(l.steps_per_s)], ["cache hit rate", fmt(l["cache/hit_rate"])],
+    ["critics' ranking", "corr " + fmt(l["critic/rank_corr"]) + " · AUC " + fmt(l["critic/rank_auc"]) +
+      (l["actor/q_gate_open"] === undefined ? "" : (l["actor/q_gate_open"] ? " · Q term on" : " · Q term held off"))],
+    ["critics' value", fmt(l["critic/q_mean"])],
     ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
   ];
   $("status").replaceChildren(...rows.flatMap(([k, v]) => {

@@ -21,6 +21,7 @@ class StatusPanel:
             + (f" · episode {status.get('episode')} step {status.get('episode_step')}" if "episode" in status else "")
             + (f" · success {rolling.get('rolling_success', 0):.0%}" if rolling else "")
             + learner_line(status.get("learner"))
+            + critics_line(status.get("learner"))
             + (f"\n\n*{status['error']}*" if status.get("error") else "")
         )
         if self.text.content != text:
@@ -38,6 +39,19 @@ def learner_line(learner: dict | None) -> str:
     line = f"\n\nLearner **{state}**" + (f" · restarted {restarts}x" if restarts else "")
     error = str(learner.get("last_error") or "").strip().splitlines()
     return line + (f" · last: *{error[-1][:160]}*" if error and state != "running" else "")
+
+
+def critics_line(learner: dict | None) -> str:
+    """How far the critics are along: their value of replay's chunks, how they rank held-out windows, and
+    whether the actor follows them yet (the stable recipe's gate)."""
+    if not learner or "critic/q_mean" not in learner:
+        return ""
+    line = f"\n\nCritics: Q {learner['critic/q_mean']:.2f}"
+    if "critic/rank_corr" in learner:
+        line += f" · rank corr {learner['critic/rank_corr']:.2f} · AUC {learner.get('critic/rank_auc', 0.0):.2f}"
+    if "actor/q_gate_open" in learner:
+        line += " · **Q term on**" if learner["actor/q_gate_open"] else " · Q term held off until they rank"
+    return line
 
 
 def populate_status_panel(server: viser.ViserServer, dashboard_url: str) -> StatusPanel:
