@@ -101,16 +101,18 @@ def make_learner(cfg, seed: int = 0, short: bool = False):
 
 
 class Calls:
-    """Wraps a function of a module, recording each call's arguments and result."""
+    """Wraps a function of a module, recording each call's positional arguments and result (`calls`) and its
+    keyword arguments (`keywords`)."""
 
     def __init__(self, monkeypatch, module, name: str) -> None:
         self.calls: list[tuple[tuple, object]] = []
+        self.keywords: list[dict] = []
         inner = getattr(module, name)
 
         def wrapper(*args, **kwargs):
-            assert not kwargs, f"{name} called with keywords {sorted(kwargs)}: update this test's capture"
-            result = inner(*args)
+            result = inner(*args, **kwargs)
             self.calls.append((args, result))
+            self.keywords.append(kwargs)
             return result
 
         monkeypatch.setattr(module, name, wrapper)
@@ -358,3 +360,35 @@ def test_the_grounding_update_scores_the_anchors_of_a_proposal_valid_demo_batch(
     assert attention is anchors.attention  # the raw anchor attention of the batch's own frames
     torch.testing.assert_close(prefix.context, learner.prefix_source.get(batch.obs_keys).context, atol=1e-5, rtol=0)
     assert info["ground/total"] == pytest.approx(float(loss.detach()))
+
+
+# ----- configuration reaching the update ---------------------------------------------------------------------
+def test_the_optimisers_use_the_configured_learning_rates():
+    cfg = wiring_config()
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, actor_lr=1.5e-4, critic_lr=7e-4))
+    learner, _ = make_learner(cfg)
+    assert [g["lr"] for g in learner.actor_opt.param_groups] == [1.5e-4]
+    assert [g["lr"] for g in learner.critic_opt.param_groups] == [7e-4]
+
+
+def test_bc_source_demo_reaches_the_actor_loss_as_the_batchs_demo_rows(monkeypatch):
+    cfg = wiring_config("rl-cp")
+    cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, bc_source="demo"))
+    learner, _ = make_learner(cfg)
+    sampled = Calls(monkeypatch, learner_module, "sample_balanced")
+    actor = Calls(monkeypatch, losses, "actor_loss")
+    learner.step()
+    [(_, batch)] = sampled.calls
+    [(args, _)] = actor.calls
+    assert len(args) == 8 and torch.equal(args[7], batch.from_demo) and 0 < int(batch.from_demo.sum()) < BATCH
+    assert torch.equal(args[1], batch.actions)
+    assert (args[3], args[4], args[6]) == (cfg.learner.lambda_bc, cfg.learner.lambda_q, cfg.learner.lambda_gen)
+
+
+def test_anchors_without_a_grounding_objective_get_no_grounding_update():
+    cfg = tiny_run_config("graft")
+    cfg = dataclasses.replace(cfg, grounding=dataclasses.replace(cfg.grounding, objective="none"))
+    learner, _ = make_learner(cfg)
+    assert learner.policy.anchors is not None and not learner.grounding_on
+    metrics = {k for _ in range(cfg.grounding.period) for k in learner.step().metrics}
+    assert not any(k.startswith("ground/") for k in metrics)
