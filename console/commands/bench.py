@@ -24,6 +24,7 @@ BENCHMARKS = (
         "console.commands.bench_learner_process",
         "the learner beside a 10 Hz loop (process or thread) against alone; publication, shipping, restart",
     ),
+    ("scale", "console.commands.bench_scale", "Ray: env steps/s and learner updates/s against the env workers"),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
 )
 
