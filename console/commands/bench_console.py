@@ -44,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-demos", type=int, default=4, help="demonstrations recorded for the run")
     parser.add_argument("--min-online-windows", type=int, default=20, help="learning starts after this many windows")
     parser.add_argument("--out", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--standalone-steps", type=int, default=30, help="timed learner steps alone afterwards")
     parser.add_argument(
         "--clients",
         type=int,
@@ -193,8 +194,13 @@ def measure(args: argparse.Namespace) -> dict:
             http.post("/api/control/hand-back").raise_for_status()
         cameras.stop_event.set()
         image_size = manager.run.config.model.prefix.image_size
+        run_dir = manager.run.run_dir
     finally:
         console.close()
+    from console.bench.standalone import standalone_updates_per_s
+
+    print("timing the same update alone ...", flush=True)
+    alone = standalone_updates_per_s(run_dir, args.standalone_steps)
     views = frames[0][1] if frames else 0
     from console.bench.success import machine_summary
     from graft_core.checkpoint import prior_identity
@@ -209,6 +215,8 @@ def measure(args: argparse.Namespace) -> dict:
         "seconds": elapsed,
         "control": {"rate_hz": len(periods_ms) / (sum(periods_ms) / 1e3), **_percentiles(periods_ms)},
         "learner_steps_per_s": iterations / elapsed,
+        "standalone_steps_per_s": alone,
+        "ratio_to_standalone": iterations / elapsed / alone,
         "takeover": _percentiles(latencies),
         "camera_stream": {"frames_per_s_per_view": len(frames) / elapsed, "views": views},
         "viewer_painted_frames": app.state.camera_stream.painted,
@@ -225,7 +233,9 @@ def run(args: argparse.Namespace) -> int:
         ("control step period p50 (ms)", control["p50_ms"], ""),
         ("control step period p99 (ms)", control["p99_ms"], f"< {TARGET_P99_MS:g}"),
         ("control step period max (ms)", control["max_ms"], ""),
-        ("learner iterations/s (running)", figures["learner_steps_per_s"], "> 0"),
+        ("learner updates/s beside the loop", figures["learner_steps_per_s"], "> 0"),
+        ("the same update alone (updates/s)", figures["standalone_steps_per_s"], ""),
+        ("beside the loop / alone", figures["ratio_to_standalone"], ">= 0.9"),
         ("take over -> first h=1 step p50 (ms)", takeover["p50_ms"], ""),
         ("take over -> first h=1 step p99 (ms)", takeover["p99_ms"], f"< {TARGET_TAKEOVER_MS:g}"),
         ("take over -> first h=1 step max (ms)", takeover["max_ms"], ""),

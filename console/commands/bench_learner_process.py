@@ -59,10 +59,10 @@ def _percentile(values, q: float) -> float:
 
 
 def measure(args: argparse.Namespace) -> dict:
+    from console.bench.standalone import standalone_updates_per_s
     from console.bench.success import machine_summary
-    from console.run.factory import RunSpec, build_learner, build_run
+    from console.run.factory import RunSpec, build_run
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
-    from graft_core.runtime.learner_process import LearnerStart
 
     scratch = Path(tempfile.mkdtemp(prefix="graft-bench-learner-process-"))
     spec = RunSpec(
@@ -122,17 +122,10 @@ def measure(args: argparse.Namespace) -> dict:
             }
     runtime.stop()
     loop.join(120)
-    episodes = runtime.episode_index
     print("timing the same update alone ...", flush=True)
-    alone = build_learner(spec, scratch / "run", budget_steps, LearnerStart(episodes=episodes, version_floor=0))
-    for _ in range(args.standalone_steps):  # the cache fills as in the run
-        alone.step()
-    start = time.perf_counter()
-    for _ in range(args.standalone_steps):
-        alone.step()
-    figures["standalone_updates_per_s"] = args.standalone_steps / (time.perf_counter() - start)
+    figures["standalone_updates_per_s"] = standalone_updates_per_s(scratch / "run", args.standalone_steps, budget_steps)
     figures["ratio_to_standalone"] = figures["learner_updates_per_s"] / figures["standalone_updates_per_s"]
-    figures["episodes"] = episodes
+    figures["episodes"] = runtime.episode_index
     return figures
 
 

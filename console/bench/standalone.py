@@ -1,0 +1,28 @@
+"""The learner's update measured alone: the reference a learner beside the control loop is compared with."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+
+def standalone_updates_per_s(run_dir: Path, steps: int = 30, budget_steps: int | None = None) -> float:
+    """Updates/s of the run's learner alone in this process: built from the run's own logs as its process
+    builds it, `steps` updates first to fill the prefix cache as the run had, then `steps` timed."""
+    from console.run.factory import RunSpec, build_learner
+    from graft_core.episode_log import list_episode_logs
+    from graft_core.runtime.learner_process import LearnerStart
+
+    run_dir = Path(run_dir)
+    spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
+    episodes = len(list_episode_logs(run_dir / "episodes"))
+    learner = build_learner(spec, run_dir, budget_steps, LearnerStart(episodes=episodes, version_floor=0))
+    if not learner.ready():
+        raise RuntimeError(f"{run_dir} holds too few online windows for the learner to update")
+    for _ in range(steps):
+        learner.step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        learner.step()
+    return steps / (time.perf_counter() - start)
