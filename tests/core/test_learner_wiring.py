@@ -21,7 +21,7 @@ from graft_core import losses
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
 from graft_core.replay.buffer import ReplayBuffers
-from graft_core.replay.sampler import make_batch, sample_balanced
+from graft_core.replay.sampler import make_batch, sample_balanced, sample_proposal_demo
 from graft_core.synthetic import synthetic_episode
 from tests.tiny_config import tiny_run_config
 
@@ -392,3 +392,20 @@ def test_anchors_without_a_grounding_objective_get_no_grounding_update():
     assert learner.policy.anchors is not None and not learner.grounding_on
     metrics = {k for _ in range(cfg.grounding.period) for k in learner.step().metrics}
     assert not any(k.startswith("ground/") for k in metrics)
+
+
+def test_proposal_demo_batches_follow_the_callers_stream_and_are_demo_rows():
+    cfg = tiny_run_config("graft")
+    rng = np.random.default_rng(0)
+    buffers = ReplayBuffers.from_run_config(cfg)
+    for i in range(2):
+        buffers.add_demonstration(
+            synthetic_episode(f"d{i}", 12, cfg.model.prefix, rng, demonstration=True, proposal_every=2)
+        )
+    draws = [sample_proposal_demo(buffers, 6, np.random.default_rng(seed)) for seed in (5, 5, 6)]
+    assert draws[0].obs_keys == draws[1].obs_keys != draws[2].obs_keys  # the generator alone decides the draw
+    for batch in draws:
+        assert batch.from_demo.tolist() == [True] * 6 and bool(batch.mask_valid.any(dim=(1, 2)).all())
+    assert len(sample_proposal_demo(buffers, 1, np.random.default_rng(0))) == 1
+    with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
+        sample_proposal_demo(buffers, 0, np.random.default_rng(0))
