@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="also write the figures to this JSON file")
     parser.add_argument("--standalone-steps", type=int, default=30, help="timed learner steps alone afterwards")
     parser.add_argument(
+        "--learner", choices=("process", "thread"), default="process", help="where the run's learner runs"
+    )
+    parser.add_argument(
         "--clients",
         type=int,
         nargs="+",
@@ -127,6 +130,7 @@ class _Console:
                 prior_dir=self.prior_dir,
                 num_demos=args.num_demos,
                 overrides={"replay": {"min_online_windows": args.min_online_windows}},
+                learner=args.learner,
             )
         )
         self.port, self.viser_port = _free_port(), _free_port()
@@ -211,6 +215,7 @@ def measure(args: argparse.Namespace) -> dict:
         "machine": machine_summary(),
         "task": args.task,
         "method": args.method,
+        "learner": args.learner,
         "image_size": image_size,
         "seconds": elapsed,
         "control": {"rate_hz": len(periods_ms) / (sum(periods_ms) / 1e3), **_percentiles(periods_ms)},
