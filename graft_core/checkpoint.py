@@ -64,6 +64,21 @@ def prior_identity(prior_dir: str | Path) -> dict[str, str]:
     }
 
 
+EVALUATION_FILE = "evaluation.json"  # the prior's measured frozen success per task, beside its weights
+
+
+def prior_frozen_success(prior_dir: str | Path) -> dict[str, float]:
+    """Task -> the prior's measured frozen success rate, from its evaluation.json; {} when it has none or the
+    file was measured on other weights or another config (its fingerprints differ from the folder's)."""
+    path = Path(prior_dir) / EVALUATION_FILE
+    if not path.is_file():
+        return {}
+    record = json.loads(path.read_text())
+    if any(record.get(key) != value for key, value in prior_identity(prior_dir).items()):
+        return {}
+    return {task: float(figures["success_rate"]) for task, figures in record.get("tasks", {}).items()}
+
+
 # ----- configs ---------------------------------------------------------------------------------------------
 def model_config_to_dict(cfg: ModelConfig) -> dict:
     """JSON-able dict of a ModelConfig (tuples become lists)."""

@@ -30,7 +30,7 @@ import sim
 from console.live.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.live.teleop import Teleop
 from console.run.factory import Run, RunSpec, build_run
-from graft_core.checkpoint import DEFAULT_PRIOR_DIR
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_frozen_success
 from graft_core.config import METHODS
 from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 from graft_core.runtime.interventions import OverrideChannel
@@ -341,6 +341,7 @@ class RunManager:
         if run is not None:
             runtime = run.runtime
             learner = runtime.learner.stats()
+            status["prior_success"] = prior_frozen_success(run.spec.prior_dir).get(run.spec.task)
             status.update(
                 episode=runtime.episode_index,
                 env_steps=runtime.env_steps,

@@ -19,13 +19,14 @@ class CurvesPanel:
         with server.gui.add_folder("Curves", order=20):
             self.figures = server.gui.add_markdown("Learner: *not started*")
             self.outcomes = server.gui.add_uplot(
-                (np.zeros(1), np.zeros(1), np.zeros(1)),
+                (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1)),
                 (
                     uplot.Series(label="wall s"),
-                    _series("rolling success", "#2a9d8f"),
+                    _series("autonomous success", "#2a9d8f"),
                     _series("intervention rate", "#e76f51"),
+                    uplot.Series(label="prior (frozen)", stroke="#8d99ae", width=1, dash=(6, 4)),
                 ),
-                title="Rolling success / intervention rate (last 10 episodes)",
+                title="Success without intervention / intervention rate (last 10 episodes); the prior's frozen rate",
                 scales={"x": uplot.Scale(time=False), "y": uplot.Scale(range=(0, 1))},
                 aspect=1.6,
             )
@@ -60,10 +61,12 @@ class CurvesPanel:
         rows = history[-HISTORY:]
         if rows:
             t = np.array([r["wall_s"] for r in rows], np.float64)
+            prior = status.get("prior_success")
             self.outcomes.data = (
                 t,
-                np.array([r["rolling_success"] for r in rows]),
+                np.array([r["rolling_success"] for r in rows]),  # autonomous successes: no intervention
                 np.array([r["intervention_rate"] for r in rows]),
+                np.full(t.shape, np.nan if prior is None else float(prior)),
             )
             self.lengths.data = (t, np.array([r["length"] for r in rows], np.float64))
         learner = status.get("learner") or {}

@@ -179,3 +179,26 @@ def test_a_version_1_checkpoint_is_refused_with_the_reason(prior, tmp_path):
     with pytest.raises(CheckpointError, match="version 1.*retrain") as err:
         load_prior(tmp_path / "old")
     assert str(path) in str(err.value)
+
+
+def test_the_priors_frozen_success_is_read_only_for_the_weights_it_was_measured_on(tmp_path):
+    import json
+    import shutil
+
+    from graft_core.checkpoint import DEFAULT_PRIOR_DIR, EVALUATION_FILE, prior_frozen_success
+
+    shipped = prior_frozen_success(DEFAULT_PRIOR_DIR)
+    assert shipped["petri_dish_delid"] == 0.54 and set(shipped) == {
+        "petri_dish_delid",
+        "centrifuge_tube_load",
+        "liquid_transfer",
+        "pipette_tip_attach",
+    }
+    copy = tmp_path / "prior"
+    shutil.copytree(DEFAULT_PRIOR_DIR, copy)
+    assert prior_frozen_success(copy) == shipped
+    record = json.loads((copy / EVALUATION_FILE).read_text())
+    record["prior"] = "0" * len(record["prior"])  # measured on other weights
+    (copy / EVALUATION_FILE).write_text(json.dumps(record))
+    assert prior_frozen_success(copy) == {}
+    assert prior_frozen_success(tmp_path) == {}  # no evaluation at all
