@@ -26,6 +26,10 @@ class PrefixConfig:
     mlp_width: int = 1024
     vocab_size: int = 1024  # hashed word vocabulary of the embedded tokenizer
     max_text_tokens: int = 16
+    # "embedded": the small prefix above; "paligemma": a pretrained PaliGemma (or a pi0 checkpoint's) loaded
+    # from the local folder `backbone_path` (docs/backbone.md); its sizes then replace the ones above.
+    backbone: Literal["embedded", "paligemma"] = "embedded"
+    backbone_path: str = ""
 
     @property
     def head_dim(self) -> int:

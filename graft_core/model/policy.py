@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from graft_core.config import ModelConfig
+from graft_core.config import ModelConfig, PrefixConfig
 from graft_core.model.action_expert import ActionExpert
 from graft_core.model.anchors import AnchorOutput, ViewAnchors
 from graft_core.model.heads import ActionHead, make_head
@@ -28,11 +28,24 @@ class PolicyOutput:
     action_attention: Tensor | None  # (B, H, T) final-layer action-token attention (when asked)
 
 
+def build_prefix(cfg: PrefixConfig) -> PrefixEncoder:
+    """The frozen prefix `cfg.backbone` names: the embedded one, or a PaliGemma/pi0 from a local folder."""
+    if cfg.backbone == "embedded":
+        return TinyVLMPrefix(cfg)
+    if cfg.backbone == "paligemma":
+        if not cfg.backbone_path:
+            raise ValueError("the paligemma backbone needs prefix.backbone_path (a local PaliGemma or pi0 folder)")
+        from graft_core.model.paligemma_prefix import load_backbone  # needs the optional transformers
+
+        return load_backbone(cfg.backbone_path, cfg)
+    raise ValueError(f"unknown prefix backbone {cfg.backbone!r}; expected 'embedded' or 'paligemma'")
+
+
 class GraftPolicy(nn.Module):
     def __init__(self, cfg: ModelConfig, prefix: PrefixEncoder | None = None) -> None:
         super().__init__()
         self.cfg = cfg
-        self.prefix = prefix if prefix is not None else TinyVLMPrefix(cfg.prefix)
+        self.prefix = prefix if prefix is not None else build_prefix(cfg.prefix)
         self.anchors = (
             ViewAnchors(cfg.anchors, self.prefix.views, self.prefix.width, cfg.expert.width)
             if cfg.anchors.enabled
