@@ -46,6 +46,13 @@ class GraftPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.prefix = prefix if prefix is not None else build_prefix(cfg.prefix)
+        grid = cfg.prefix.patches_per_view  # proposal masks and token-reading critics are sized by the config
+        off = {v: self.prefix.patches_per_view(v) for v in self.prefix.views if self.prefix.patches_per_view(v) != grid}
+        if off:
+            raise ValueError(
+                f"the prefix gives {off} patch tokens per view where the config's grid has {grid} "
+                "((image_size / patch_size)^2): set prefix.image_size and prefix.patch_size to the backbone's"
+            )
         self.anchors = (
             ViewAnchors(cfg.anchors, self.prefix.views, self.prefix.width, cfg.expert.width)
             if cfg.anchors.enabled

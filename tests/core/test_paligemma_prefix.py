@@ -122,8 +122,10 @@ def test_policy_on_the_paligemma_prefix_samples_chunks():
             assert attention.shape[-1] == 16, view
 
 
-def test_the_backbone_stays_frozen_while_the_learner_trains():
+@pytest.mark.parametrize("cache", [True, False])
+def test_the_backbone_stays_frozen_while_the_learner_trains(cache):
     cfg = tiny_run_config("graft")
+    cfg = dataclasses.replace(cfg, cache=dataclasses.replace(cfg.cache, enabled=cache))
     torch.manual_seed(0)
     policy = GraftPolicy(cfg.model, prefix=_prefix(cfg))
     policy.train()
@@ -157,6 +159,13 @@ def test_a_transformers_folder_loads_offline(tmp_path):
     assert isinstance(loaded, PaliGemmaPrefix) and loaded.tokenizer is None
     obs = _obs(cfg, n=2)
     torch.testing.assert_close(loaded(obs).keys[1], prefix(obs).keys[1])
+
+
+def test_a_policy_refuses_a_backbone_whose_patch_grid_is_not_the_configs():
+    cfg = tiny_run_config("graft")
+    other = dataclasses.replace(cfg.model, prefix=dataclasses.replace(cfg.model.prefix, patch_size=4))
+    with pytest.raises(ValueError, match="patch tokens per view"):
+        GraftPolicy(other, prefix=_prefix(cfg))
 
 
 def test_embedded_is_the_default_and_paligemma_needs_a_folder():
