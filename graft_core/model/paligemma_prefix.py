@@ -14,11 +14,13 @@ L Gemma layers, H_kv key/value heads, hd head dim, T_text instruction tokens.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
 from torch import Tensor
 
 from graft_core.config import PrefixConfig
@@ -249,12 +251,42 @@ def load_backbone(folder: str | Path, cfg: PrefixConfig, **kwargs) -> PaliGemmaP
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: backbone folder not found")
-    config_path = folder / "config.json"
-    if config_path.is_file():
-        try:
-            model_type = json.loads(config_path.read_text()).get("model_type")
-        except (OSError, json.JSONDecodeError, AttributeError):
-            model_type = None
-        if model_type == "paligemma":
-            return PaliGemmaPrefix.from_pretrained(folder, cfg, **kwargs)
+    if _is_transformers_folder(folder):
+        return PaliGemmaPrefix.from_pretrained(folder, cfg, **kwargs)
     return PaliGemmaPrefix.from_pi0(folder, cfg, **kwargs)
+
+
+def _is_transformers_folder(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "config.json").read_text()).get("model_type") == "paligemma"
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return False
+
+
+def backbone_grid(folder: str | Path) -> tuple[int, int]:
+    """(image size, patch size) of a local backbone's vision tower, read without loading its weights."""
+    folder = Path(folder)
+    if _is_transformers_folder(folder):
+        vision = _transformers().AutoConfig.from_pretrained(str(folder), local_files_only=True).vision_config
+        return vision.image_size, vision.patch_size
+    from graft_core.model.pi0_weights import PALIGEMMA_MARK, weight_files
+
+    shapes = {}
+    for file in weight_files(folder):
+        with safe_open(str(file), framework="pt") as handle:
+            for key in handle.keys():
+                if PALIGEMMA_MARK in key and ".embeddings." in key and "vision" in key:
+                    shapes[key.rsplit(".embeddings.", 1)[1]] = handle.get_slice(key).get_shape()
+    if "patch_embedding.weight" not in shapes or "position_embedding.weight" not in shapes:
+        raise FileNotFoundError(f"{folder}: neither a PaliGemma config.json nor pi0 weights with a vision tower")
+    patch = shapes["patch_embedding.weight"][-1]
+    return round(shapes["position_embedding.weight"][0] ** 0.5) * patch, patch
+
+
+def paligemma_prefix_config(cfg: PrefixConfig, folder: str | Path) -> PrefixConfig:
+    """`cfg` set to the local backbone in `folder`, its image and patch sizes the vision tower's (so the
+    images are rendered at its input size and proposal masks have its patch grid)."""
+    image_size, patch_size = backbone_grid(folder)
+    return dataclasses.replace(
+        cfg, backbone="paligemma", backbone_path=str(folder), image_size=image_size, patch_size=patch_size
+    )

@@ -13,7 +13,11 @@ transformers = pytest.importorskip("transformers")
 
 from graft_core.learner import Learner  # noqa: E402
 from graft_core.model.obs import batch_from_observations  # noqa: E402
-from graft_core.model.paligemma_prefix import PaliGemmaPrefix, load_backbone  # noqa: E402
+from graft_core.model.paligemma_prefix import (  # noqa: E402
+    PaliGemmaPrefix,
+    load_backbone,
+    paligemma_prefix_config,
+)
 from graft_core.model.pi0_weights import (  # noqa: E402
     EXPERT_MARK,
     Pi0WeightsError,
@@ -157,8 +161,12 @@ def test_a_transformers_folder_loads_offline(tmp_path):
     pc = dataclasses.replace(cfg.model.prefix, backbone="paligemma", backbone_path=str(tmp_path / "paligemma"))
     loaded = build_prefix(pc)
     assert isinstance(loaded, PaliGemmaPrefix) and loaded.tokenizer is None
+    grid = paligemma_prefix_config(dataclasses.replace(cfg.model.prefix, image_size=128), tmp_path / "paligemma")
+    assert (grid.image_size, grid.patch_size) == (32, 8)
     obs = _obs(cfg, n=2)
     torch.testing.assert_close(loaded(obs).keys[1], prefix(obs).keys[1])
+    policy = GraftPolicy(dataclasses.replace(cfg.model, prefix=pc))  # from the settings alone
+    assert isinstance(policy.prefix, PaliGemmaPrefix) and policy.infer(obs).actions.shape == (2, 10, 7)
 
 
 def test_a_policy_refuses_a_backbone_whose_patch_grid_is_not_the_configs():
@@ -215,6 +223,8 @@ def test_pi0_folder_is_found_by_the_backbone_setting(tmp_path):
     inferred = infer_paligemma_config(read_pi0_prefix_state(tmp_path / "pi0"), VISION_HEAD_DIM, TEXT_HEAD_DIM)
     loaded = load_backbone(tmp_path / "pi0", cfg.model.prefix, paligemma_config=inferred)
     assert isinstance(loaded, PaliGemmaPrefix) and loaded.num_layers == 2
+    pc = paligemma_prefix_config(dataclasses.replace(cfg.model.prefix, image_size=128, patch_size=16), tmp_path / "pi0")
+    assert (pc.backbone, pc.backbone_path, pc.image_size, pc.patch_size) == ("paligemma", str(tmp_path / "pi0"), 32, 8)
 
 
 def test_mismatched_or_missing_pi0_weights_are_refused_by_name(tmp_path):
@@ -271,3 +281,45 @@ def test_registered_instructions_go_through_the_tokenizer():
     other = _obs(cfg, n=1, instruction="close the lid")  # not registered: hashed ids, clipped
     ids, _ = prefix.text_ids(other.text_tokens, other.text_mask)
     assert int(ids.max()) < 300
+
+
+def test_pi0_sized_weights_read_as_pi0s_architecture_and_fit_the_contract():
+    """The shapes of pi0's PaliGemma 3B (SigLIP So400m/14 at 224 px, Gemma 2B), as meta tensors: no memory."""
+    with torch.device("meta"):
+        reference = transformers.PaliGemmaForConditionalGeneration(
+            infer_paligemma_config(
+                {
+                    "vision_tower.embeddings.patch_embedding.weight": torch.empty(1152, 3, 14, 14),
+                    "vision_tower.embeddings.position_embedding.weight": torch.empty(256, 1152),
+                    **{f"vision_tower.encoder.layers.{i}.mlp.fc1.weight": torch.empty(4304, 1152) for i in range(27)},
+                    "language_model.embed_tokens.weight": torch.empty(257152, 2048),
+                    **{f"language_model.layers.{i}.mlp.gate_proj.weight": torch.empty(16384, 2048) for i in range(18)},
+                    "language_model.layers.0.self_attn.q_proj.weight": torch.empty(2048, 2048),
+                    "language_model.layers.0.self_attn.k_proj.weight": torch.empty(256, 2048),
+                }
+            )
+        )
+        state = {canonical_key(k): v for k, v in reference.state_dict().items()}
+        model = transformers.PaliGemmaForConditionalGeneration(infer_paligemma_config(state))
+    assert sum(v.numel() for k, v in state.items() if not k.startswith("lm_head.")) > 2.9e9
+    written = {to_pi0_key(k) for k in state}
+    for key in (
+        "model.paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers.26.self_attn.v_proj.weight",
+        "model.paligemma_with_expert.paligemma.model.language_model.layers.17.mlp.down_proj.weight",
+        "model.paligemma_with_expert.paligemma.model.multi_modal_projector.linear.weight",
+        "model.paligemma_with_expert.paligemma.lm_head.weight",
+    ):
+        assert key in written, key
+    assert {canonical_key(k): tuple(v.shape) for k, v in model.state_dict().items()} == {
+        k: tuple(v.shape) for k, v in state.items()
+    }
+    cfg = tiny_run_config("graft")
+    pc = dataclasses.replace(cfg.model.prefix, image_size=224, patch_size=14)
+    prefix = PaliGemmaPrefix(model, pc)
+    assert (prefix.width, prefix.num_layers, prefix.num_kv_heads, prefix.head_dim) == (2048, 18, 1, 256)
+    assert prefix.view_token_slices == {"side": slice(0, 256), "wrist": slice(256, 512)}
+    # The trainable pathway sized for it: one expert layer per Gemma layer, attending with Gemma's head size.
+    policy = GraftPolicy(dataclasses.replace(cfg.model, prefix=pc), prefix=prefix)
+    layers = policy.head.expert.layers
+    assert len(layers) == 18 and layers[0].kv.out_features == 2 * 1 * 256
+    assert policy.anchors.q.in_features == 2048
