@@ -81,7 +81,8 @@ class PaliGemmaPrefix(PrefixEncoder):
         self.num_kv_heads = text.num_key_value_heads
         self.head_dim = getattr(text, "head_dim", None) or text.hidden_size // text.num_attention_heads
         self.image_size = vision.image_size
-        self.image_token_id = config.image_token_id
+        token = getattr(config, "image_token_id", None)  # `image_token_index` in transformers < 4.48
+        self.image_token_id = token if token is not None else config.image_token_index
         self.vocab_size = text.vocab_size
         num_patches = (vision.image_size // vision.patch_size) ** 2
         self._slices = {v: slice(i * num_patches, (i + 1) * num_patches) for i, v in enumerate(cfg.views)}

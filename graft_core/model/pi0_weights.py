@@ -144,10 +144,14 @@ def infer_paligemma_config(
         hidden_activation="gelu_pytorch_tanh",
         rms_norm_eps=1e-6,
     )
+    # The image placeholder: the vocabulary's last id, which no instruction uses (its embedding is replaced
+    # by the image features); inside the vocabulary, so every transformers version can embed it.
+    token = vocab - 1
     return PaliGemmaConfig(
         vision_config=vision.to_dict(),
         text_config=text.to_dict(),
-        image_token_id=vocab,  # pi0 (as PaliGemma): one past the vocabulary, never a text id
+        image_token_id=token,
+        image_token_index=token,
         projection_dim=width,
     )
 

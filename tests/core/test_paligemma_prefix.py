@@ -34,9 +34,9 @@ from tests.tiny_config import tiny_run_config  # noqa: E402
 VISION_HEAD_DIM, TEXT_HEAD_DIM = 16, 16
 
 
-def tiny_paligemma_config(image_token_id: int = 300):
+def tiny_paligemma_config(image_token_id: int = 299):
     """SigLIP of 32 px images in 8 px patches (16 tokens a view, as the tiny run config's grid) and a
-    two-layer Gemma of width 48 with one key/value head; the image token one past the vocabulary, as PaliGemma's."""
+    two-layer Gemma of width 48 with one key/value head; the image token the vocabulary's last id."""
     vision = transformers.SiglipVisionConfig(
         hidden_size=32,
         intermediate_size=64,
@@ -57,7 +57,11 @@ def tiny_paligemma_config(image_token_id: int = 300):
         head_dim=TEXT_HEAD_DIM,
     )
     return transformers.PaliGemmaConfig(
-        vision_config=vision.to_dict(), text_config=text.to_dict(), image_token_id=image_token_id, projection_dim=48
+        vision_config=vision.to_dict(),
+        text_config=text.to_dict(),
+        image_token_id=image_token_id,
+        image_token_index=image_token_id,  # its name in transformers < 4.48
+        projection_dim=48,
     )
 
 
@@ -280,7 +284,7 @@ def test_registered_instructions_go_through_the_tokenizer():
     assert not torch.allclose(prefix(obs).context, plain.context)
     other = _obs(cfg, n=1, instruction="close the lid")  # not registered: hashed ids, clipped
     ids, _ = prefix.text_ids(other.text_tokens, other.text_mask)
-    assert int(ids.max()) < 300
+    assert int(ids.max()) < 299
 
 
 def test_pi0_sized_weights_read_as_pi0s_architecture_and_fit_the_contract():
