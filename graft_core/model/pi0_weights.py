@@ -70,16 +70,28 @@ def weight_files(folder: str | Path) -> list[Path]:
     return files
 
 
-def read_pi0_prefix_state(folder: str | Path) -> dict[str, Tensor]:
-    """The PaliGemma weights of a pi0 checkpoint under canonical keys (only those are read into memory)."""
-    state: dict[str, Tensor] = {}
+class StoredWeight:
+    """A weight left in its safetensors file until it is copied: its shape is known without reading it."""
+
+    def __init__(self, file: Path, key: str, shape: tuple[int, ...]) -> None:
+        self.file, self.key, self.shape = file, key, torch.Size(shape)
+
+    def load(self) -> Tensor:
+        with safe_open(str(self.file), framework="pt") as handle:
+            return handle.get_tensor(self.key)
+
+
+def read_pi0_prefix_state(folder: str | Path) -> dict[str, StoredWeight]:
+    """The PaliGemma weights of a pi0 checkpoint under canonical keys, left in their files (only their
+    shapes are read; `load_pi0_prefix_into` copies them one at a time)."""
+    state: dict[str, StoredWeight] = {}
     seen: list[str] = []
     for file in weight_files(folder):
         with safe_open(str(file), framework="pt") as handle:
             for key in handle.keys():
                 seen.append(key)
                 if PALIGEMMA_MARK in key:
-                    state[canonical_key(key)] = handle.get_tensor(key)
+                    state[canonical_key(key)] = StoredWeight(file, key, tuple(handle.get_slice(key).get_shape()))
     if not state:
         raise Pi0WeightsError(
             f"{folder}: no keys holding {PALIGEMMA_MARK!r} among {len(seen)} (first: {seen[:_SHOWN]}); "
@@ -104,7 +116,9 @@ def _layer_count(state: dict[str, Tensor], stem: str) -> int:
 
 
 def infer_paligemma_config(
-    state: dict[str, Tensor], vision_head_dim: int = PI0_VISION_HEAD_DIM, text_head_dim: int = PI0_TEXT_HEAD_DIM
+    state: dict[str, Tensor | StoredWeight],
+    vision_head_dim: int = PI0_VISION_HEAD_DIM,
+    text_head_dim: int = PI0_TEXT_HEAD_DIM,
 ):
     """A PaliGemmaConfig read off canonical weights' shapes; head sizes cannot be, so they are pi0's unless given."""
     from transformers import GemmaConfig, PaliGemmaConfig, SiglipVisionConfig
@@ -160,8 +174,9 @@ def _first(names: list[str]) -> str:
     return ", ".join(names[:_SHOWN]) + (", ..." if len(names) > _SHOWN else "")
 
 
-def load_pi0_prefix_into(model: nn.Module, state: dict[str, Tensor], source: str = "pi0 weights") -> int:
-    """Copy canonical PaliGemma weights into a transformers PaliGemma `model`; returns how many were copied.
+def load_pi0_prefix_into(model: nn.Module, state: dict[str, Tensor | StoredWeight], source: str = "pi0 weights") -> int:
+    """Copy canonical PaliGemma weights (tensors, or weights still in their files, read one at a time)
+    into a transformers PaliGemma `model`; returns how many were copied.
 
     Every weight of the model (the LM head aside: tied to the embeddings, and no prefix reads it) must be
     present with its shape, and every given weight must have a place; otherwise nothing is copied and the
@@ -190,10 +205,8 @@ def load_pi0_prefix_into(model: nn.Module, state: dict[str, Tensor], source: str
         problems.append(f"{len(unexpected)} unexpected: {_first(unexpected)}")
     if problems:
         raise Pi0WeightsError(f"{source}: the PaliGemma weights do not fit the backbone; " + "; ".join(problems))
-    mapped = {by_canonical[key]: state[key].to(own[by_canonical[key]].dtype) for key in wanted}
     with torch.no_grad():
-        result = model.load_state_dict(mapped, strict=False)
-    left = [name for name in result.missing_keys if not canonical_key(name).startswith("lm_head.")]
-    if left:
-        raise Pi0WeightsError(f"{source}: {len(left)} weights were not loaded: {_first(left)}")
-    return len(mapped)
+        for key in wanted:  # in place, one at a time: the model's memory and one weight's at most
+            value = state[key]
+            own[by_canonical[key]].copy_(value.load() if isinstance(value, StoredWeight) else value)
+    return len(wanted)
