@@ -134,6 +134,7 @@ class PaliGemmaPrefix(PrefixEncoder):
         for row, (row_ids, row_mask) in enumerate(zip(tokens.tolist(), mask.tolist(), strict=True)):
             known = self._instructions.get(tuple(t for t, m in zip(row_ids, row_mask, strict=True) if m))
             if known is not None:
+                known = known[: ids.shape[1]]
                 ids[row] = 0
                 mask[row] = False
                 ids[row, : len(known)] = torch.tensor(known, device=ids.device)
