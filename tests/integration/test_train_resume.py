@@ -45,8 +45,10 @@ def _train(args: list[str]) -> subprocess.Popen:
 
 
 def _trained_run(prior, demos, run_dir, method: str, steps: int = 300) -> None:
-    """A short `graft train` run without the simulated human, trained to its end."""
+    """A short `graft train` run without the simulated human, trained to its end: the paper's recipe (its actor
+    updates from the first iteration), paced so the learner process is up and updating well before the end."""
     args = ["--task", TASK, "--method", method, "--budget-steps", str(steps), "--run-dir", str(run_dir)]
+    args += ["--recipe", "paper", "--realtime-hz", "30"]
     proc = _train([*args, "--demos", str(demos), "--num-demos", "2", "--prior", str(prior), "--no-human"])
     output, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, output
@@ -72,6 +74,8 @@ def test_killed_run_resumes_without_losing_or_duplicating_episodes(tiny_prior_an
             "2",
             "--prior",
             str(prior),
+            "--realtime-hz",  # paced, so the learner process has started and updated well before the budget ends
+            "40",
         ]
     )
     checkpoint = run_dir / "checkpoints" / "learner.pt"
