@@ -1,14 +1,15 @@
 """`graft bench learner-process`: the learner beside a 10 Hz control loop, in its own process or in a thread.
 
 A headless run on a sim task (the shipped prior, the simulated human, the loop held at a robot's 10 Hz)
-runs for `--seconds` once learning has started; the command prints the loop's rate and p99 step period,
-the learner's updates/s beside it, and the same learner update measured alone afterwards in this process
-(built from the run's own logs, its cache warmed first), so the ratio says how much of its own speed the
-learner keeps beside the loop (target: at least 90 %). With the process learner it also prints the
-boundary's costs: weight publication (learner's publish -> the actor's side holds it), episode shipping
-(packing a finished episode into shared memory and queueing it, done by a shipper thread: the loop itself
-only enqueues the record) and, after the measured window, one kill -9 of the
-learner and the seconds until a restarted one is learning again.
+runs for `--seconds` once learning has started and the learner's prefix cache holds 95 % of replay's
+frames (its steady state: each later frame is computed once, as it arrives). The command prints the
+loop's rate and p99 step period, the learner's updates/s beside it, and the same learner update measured
+alone afterwards in this process (built from the run's own logs, its cache filled first), so the ratio
+says how much of its own speed the learner keeps beside the loop (target: at least 90 %). With the process
+learner it also prints the boundary's costs: weight publication (the learner's publish -> the actor's
+side holds it), episode shipping (packing a finished episode into shared memory and queueing it, done by
+a shipper thread: the loop itself only enqueues the record) and, after the measured window, one kill -9
+of the learner and the seconds until a restarted one is learning again.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 TARGET_RATIO = 0.9
+WARM_COVERAGE = 0.95  # the measured window starts once the learner's cache holds this share of replay
 TARGET_HZ = 10.0
 TARGET_P99_MS = 120.0
 
@@ -37,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demos", type=Path, default=None, help="demonstrations folder (default: record 10)")
     parser.add_argument("--prior", type=Path, default=None)
     parser.add_argument("--no-kill", action="store_true", help="skip the kill -9 and restart measurement")
+    parser.add_argument(
+        "--warm-timeout", type=float, default=300.0, help="at most this long waiting for the learner's cache to warm"
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -52,6 +57,12 @@ class _TimedEnv:
 
     def __getattr__(self, name):
         return getattr(self.env, name)
+
+
+def _cache_warm(stats: dict) -> bool:
+    """The learner's prefix cache holds WARM_COVERAGE of replay's frames (as the standalone one does)."""
+    frames, entries = stats.get("replay/frames"), stats.get("cache/entries")
+    return bool(frames) and entries is not None and entries >= WARM_COVERAGE * frames
 
 
 def _percentile(values, q: float) -> float:
@@ -84,6 +95,11 @@ def measure(args: argparse.Namespace) -> dict:
         if not loop.is_alive():
             raise RuntimeError(f"the run ended before learning started: {link.error}")
         time.sleep(0.5)
+    print("waiting for the learner's prefix cache to hold the replay ...", flush=True)
+    warm_from = time.monotonic()
+    while not _cache_warm(link.stats()) and time.monotonic() - warm_from < args.warm_timeout:
+        time.sleep(0.5)
+    warm = {"reached": _cache_warm(link.stats()), "waited_s": time.monotonic() - warm_from}
     first_step, iteration0, t0 = len(timed.starts), link.iteration, time.monotonic()
     time.sleep(args.seconds)
     elapsed, updates = time.monotonic() - t0, link.iteration - iteration0
@@ -101,6 +117,7 @@ def measure(args: argparse.Namespace) -> dict:
         },
         "learner_updates_per_s": updates / elapsed,
         "updates_per_env_step": updates / max(len(periods_ms), 1),
+        "cache_warm": warm,
     }
     if args.learner == "process":
         figures["publish_ms"] = {"p50": _percentile(link.publish_ms, 50), "p99": _percentile(link.publish_ms, 99)}
