@@ -7,6 +7,13 @@ import time
 from pathlib import Path
 
 PREFILL_BATCH = 128  # frames per prefix pass while the cache is filled
+WARM_COVERAGE = 0.95  # a run's learner is measured once its cache holds this share of replay's frames
+
+
+def cache_warm(stats: dict) -> bool:
+    """Whether a learner's figures say its prefix cache holds WARM_COVERAGE of replay's frames."""
+    frames, entries = stats.get("replay/frames"), stats.get("cache/entries")
+    return bool(frames) and entries is not None and entries >= WARM_COVERAGE * frames
 
 
 def standalone_updates_per_s(run_dir: Path, steps: int = 30, budget_steps: int | None = None) -> float:

@@ -173,11 +173,11 @@ def measure(args: argparse.Namespace) -> dict:
     try:
         console.start_run()
         learner = manager.run.runtime.learner
-        from console.commands.bench_learner_process import _cache_warm
+        from console.bench.standalone import cache_warm
 
         print("waiting for the learner's prefix cache to hold the replay ...", flush=True)
         warm_from = time.monotonic()
-        while not _cache_warm(learner.stats()) and time.monotonic() - warm_from < 300:
+        while not cache_warm(learner.stats()) and time.monotonic() - warm_from < 300:
             time.sleep(0.5)
         cameras = _CameraClient(f"ws://127.0.0.1:{port}/ws/cameras")
         cameras.start()

@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 TARGET_RATIO = 0.9
-WARM_COVERAGE = 0.95  # the measured window starts once the learner's cache holds this share of replay
 TARGET_HZ = 10.0
 TARGET_P99_MS = 120.0
 
@@ -59,18 +58,12 @@ class _TimedEnv:
         return getattr(self.env, name)
 
 
-def _cache_warm(stats: dict) -> bool:
-    """The learner's prefix cache holds WARM_COVERAGE of replay's frames (as the standalone one does)."""
-    frames, entries = stats.get("replay/frames"), stats.get("cache/entries")
-    return bool(frames) and entries is not None and entries >= WARM_COVERAGE * frames
-
-
 def _percentile(values, q: float) -> float:
     return float(np.percentile(np.asarray(values, np.float64), q)) if len(values) else float("nan")
 
 
 def measure(args: argparse.Namespace) -> dict:
-    from console.bench.standalone import standalone_updates_per_s
+    from console.bench.standalone import cache_warm, standalone_updates_per_s
     from console.bench.success import machine_summary
     from console.run.factory import RunSpec, build_run
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
@@ -97,9 +90,9 @@ def measure(args: argparse.Namespace) -> dict:
         time.sleep(0.5)
     print("waiting for the learner's prefix cache to hold the replay ...", flush=True)
     warm_from = time.monotonic()
-    while not _cache_warm(link.stats()) and time.monotonic() - warm_from < args.warm_timeout:
+    while not cache_warm(link.stats()) and time.monotonic() - warm_from < args.warm_timeout:
         time.sleep(0.5)
-    warm = {"reached": _cache_warm(link.stats()), "waited_s": time.monotonic() - warm_from}
+    warm = {"reached": cache_warm(link.stats()), "waited_s": time.monotonic() - warm_from}
     first_step, iteration0, t0 = len(timed.starts), link.iteration, time.monotonic()
     time.sleep(args.seconds)
     elapsed, updates = time.monotonic() - t0, link.iteration - iteration0
