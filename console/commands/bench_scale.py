@@ -14,12 +14,14 @@ import tempfile
 import time
 from pathlib import Path
 
+MIN_WINDOW_S = 5.0  # a shorter window than this says nothing
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--task", default="centrifuge_tube_load")
     parser.add_argument("--method", default="rl-cp")
-    parser.add_argument("--steps-per-worker", type=int, default=1_500)
+    parser.add_argument("--steps-per-worker", type=int, default=4_000)
     parser.add_argument("--demos", type=Path, default=None, help="demonstrations folder (default: record 10 once)")
     parser.add_argument("--address", default=None, help="a Ray cluster to run on (default: a loopback node)")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
@@ -46,9 +48,9 @@ def measure(args: argparse.Namespace, workers: int, demos: Path) -> dict:
 
     start = time.monotonic()
     figures = train_on_ray(spec, scratch, args.steps_per_worker * workers, workers, args.address, on_progress=progress)
-    if "t1" not in marks:
-        raise RuntimeError("learning did not start while every worker ran: give more --steps-per-worker")
-    window = marks["t1"] - marks["t0"]
+    window = marks.get("t1", 0.0) - marks.get("t0", 0.0)
+    if window < MIN_WINDOW_S:
+        raise RuntimeError(f"every worker fed the learner for only {window:.1f} s: give more --steps-per-worker")
     return {
         "workers": workers,
         "window_s": window,
