@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	# torch first, the CPU build: a bare range would pull a multi-GB CUDA build. Where pip finds no local
 	# CPU wheel, name the CPU index: make test TORCH_INDEX=https://download.pytorch.org/whl/cpu
 	$(PY) -m pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(PY) -m pip install -q -e '.[dev,ray]'
+	$(PY) -m pip install -q -e '.[dev,ray,paligemma]'
 	touch $(STAMP)
 
 console: $(STAMP)
