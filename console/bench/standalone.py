@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+import torch
+
 PREFILL_BATCH = 128  # frames per prefix pass while the cache is filled
 WARM_COVERAGE = 0.95  # a run's learner is measured once its cache holds this share of replay's frames
 
@@ -18,8 +20,9 @@ def cache_warm(stats: dict) -> bool:
 
 def standalone_updates_per_s(run_dir: Path, steps: int = 30, budget_steps: int | None = None) -> float:
     """Updates/s of the run's learner alone in this process: built from the run's own logs as its process
-    builds it, its prefix cache filled with every replay frame (a run's learner reaches that within its
-    first minutes: the cache holds a slot per frame), `steps` warm-up updates, then `steps` timed."""
+    builds it, with its torch threads (`learner_threads`) and its prefix cache filled with every replay frame
+    (a run's learner reaches that within its first minutes: the cache holds a slot per frame), `steps`
+    warm-up updates, then `steps` timed."""
     from console.run.factory import RunSpec, build_learner
     from graft_core.episode_log import list_episode_logs
     from graft_core.runtime.learner_process import LearnerStart
@@ -30,12 +33,17 @@ def standalone_updates_per_s(run_dir: Path, steps: int = 30, budget_steps: int |
     learner = build_learner(spec, run_dir, budget_steps, LearnerStart(episodes=episodes, version_floor=0))
     if not learner.ready():
         raise RuntimeError(f"{run_dir} holds too few online windows for the learner to update")
-    keys = learner.buffers.frames.keys()
-    for first in range(0, len(keys), PREFILL_BATCH):
-        learner.prefix_source.get(keys[first : first + PREFILL_BATCH])
-    for _ in range(steps):
-        learner.step()
-    start = time.perf_counter()
-    for _ in range(steps):
-        learner.step()
-    return steps / (time.perf_counter() - start)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(spec.learner_threads)  # the run's learner has this many torch threads, no more
+    try:
+        keys = learner.buffers.frames.keys()
+        for first in range(0, len(keys), PREFILL_BATCH):
+            learner.prefix_source.get(keys[first : first + PREFILL_BATCH])
+        for _ in range(steps):
+            learner.step()
+        start = time.perf_counter()
+        for _ in range(steps):
+            learner.step()
+        return steps / (time.perf_counter() - start)
+    finally:
+        torch.set_num_threads(threads)

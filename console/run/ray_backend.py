@@ -252,7 +252,10 @@ def train_on_ray(
             .remote(spec, str(run_dir), workers, budget_steps)
         )
         actors = [
-            ray.remote(EnvWorker).options(num_cpus=1).remote(spec, str(run_dir), w, learner, budget_steps)
+            # Two concurrent calls: progress() answers while run_episodes() runs.
+            ray.remote(max_concurrency=2)(EnvWorker)
+            .options(num_cpus=1)
+            .remote(spec, str(run_dir), w, learner, budget_steps)
             for w in range(workers)
         ]
         share = -(-budget_steps // workers)
