@@ -18,6 +18,15 @@ def cache_warm(stats: dict) -> bool:
     return bool(frames) and entries is not None and entries >= WARM_COVERAGE * frames
 
 
+def wait_for_warm_cache(link, timeout_s: float) -> dict:
+    """Wait (at most `timeout_s`) until a run's learner link reports a warm cache; whether it did, and how long."""
+    print("waiting for the learner's prefix cache to hold the replay ...", flush=True)
+    start = time.monotonic()
+    while not cache_warm(link.stats()) and time.monotonic() - start < timeout_s:
+        time.sleep(0.5)
+    return {"reached": cache_warm(link.stats()), "waited_s": time.monotonic() - start}
+
+
 def standalone_updates_per_s(run_dir: Path, steps: int = 30, budget_steps: int | None = None) -> float:
     """Updates/s of the run's learner alone in this process: built from the run's own logs as its process
     builds it, with its torch threads (`learner_threads`) and its prefix cache filled with every replay frame

@@ -39,6 +39,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         parser.set_defaults(handler=module.run)
 
 
+def print_figures(rows: list[tuple[str, float, str]], decimals: int = 2, target_width: int = 10) -> None:
+    """A benchmark's (figure, value, target) rows as an aligned table."""
+    width = max(len(r[0]) for r in rows)
+    print(f"{'figure':<{width}} {'value':>10} {'target':>{target_width}}")
+    print("-" * (width + 12 + target_width))
+    for name, value, target in rows:
+        print(f"{name:<{width}} {value:>10.{decimals}f} {target:>{target_width}}")
+
+
 def write_figures(path: Path | None, figures: object) -> None:
     """Write a benchmark's figures as JSON to `path` (its folder created), when one was given."""
     if path is not None:

@@ -173,12 +173,9 @@ def measure(args: argparse.Namespace) -> dict:
     try:
         console.start_run()
         learner = manager.run.runtime.learner
-        from console.bench.standalone import cache_warm
+        from console.bench.standalone import wait_for_warm_cache
 
-        print("waiting for the learner's prefix cache to hold the replay ...", flush=True)
-        warm_from = time.monotonic()
-        while not cache_warm(learner.stats()) and time.monotonic() - warm_from < 300:
-            time.sleep(0.5)
+        wait_for_warm_cache(learner, 300.0)
         cameras = _CameraClient(f"ws://127.0.0.1:{port}/ws/cameras")
         cameras.start()
         time.sleep(2.0)
@@ -256,11 +253,9 @@ def run(args: argparse.Namespace) -> int:
         f"graft bench console: {figures['task']}, {figures['method']}, {figures['prior_note']}, "
         f"{figures['seconds']:.0f} s with the learner running"
     )
-    width = max(len(r[0]) for r in rows)
-    print(f"{'figure':<{width}} {'value':>10} {'target':>10}")
-    print("-" * (width + 22))
-    for name, value, target in rows:
-        print(f"{name:<{width}} {value:>10.2f} {target:>10}")
+    from console.commands.bench import print_figures
+
+    print_figures(rows, decimals=2, target_width=10)
     if args.out:
         Path(args.out).write_text(json.dumps(figures, indent=2))
         print(f"wrote {args.out}")

@@ -63,7 +63,7 @@ def _percentile(values, q: float) -> float:
 
 
 def measure(args: argparse.Namespace) -> dict:
-    from console.bench.standalone import cache_warm, standalone_updates_per_s
+    from console.bench.standalone import standalone_updates_per_s, wait_for_warm_cache
     from console.bench.success import machine_summary
     from console.run.factory import RunSpec, build_run
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
@@ -88,11 +88,7 @@ def measure(args: argparse.Namespace) -> dict:
         if not loop.is_alive():
             raise RuntimeError(f"the run ended before learning started: {link.error}")
         time.sleep(0.5)
-    print("waiting for the learner's prefix cache to hold the replay ...", flush=True)
-    warm_from = time.monotonic()
-    while not cache_warm(link.stats()) and time.monotonic() - warm_from < args.warm_timeout:
-        time.sleep(0.5)
-    warm = {"reached": cache_warm(link.stats()), "waited_s": time.monotonic() - warm_from}
+    warm = wait_for_warm_cache(link, args.warm_timeout)
     first_step, iteration0, t0 = len(timed.starts), link.iteration, time.monotonic()
     time.sleep(args.seconds)
     elapsed, updates = time.monotonic() - t0, link.iteration - iteration0
@@ -140,7 +136,7 @@ def measure(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.commands.bench import write_figures
+    from console.commands.bench import print_figures, write_figures
 
     figures = measure(args)
     control = figures["control"]
@@ -170,10 +166,6 @@ def run(args: argparse.Namespace) -> int:
         f"graft bench learner-process: {figures['task']}, {figures['method']}, {figures['learner']} learner, "
         f"{figures['seconds']:.0f} s measured, {figures['episodes']} episodes"
     )
-    width = max(len(r[0]) for r in rows)
-    print(f"{'figure':<{width}} {'value':>10} {'target':>8}")
-    print("-" * (width + 20))
-    for name, value, target in rows:
-        print(f"{name:<{width}} {value:>10.3f} {target:>8}")
+    print_figures(rows, decimals=3, target_width=8)
     write_figures(args.out, figures)
     return 0
