@@ -61,6 +61,17 @@ def nested(dotted: dict[str, Any]) -> dict:
     return out
 
 
+def dotted(overrides: dict, path: str = "") -> dict[str, Any]:
+    """The inverse of `nested`: {"model": {"critic": {"hidden": 512}}} -> {"model.critic.hidden": 512}."""
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            out.update(dotted(value, f"{path}{key}."))
+        else:
+            out[f"{path}{key}"] = value
+    return out
+
+
 def merged(base: dict, more: dict) -> dict:
     """Nested overrides `base` with `more`'s settings on top (a deep merge; neither is changed)."""
     out = dict(base)

@@ -7,7 +7,8 @@ per actor update). `stable` is the field's established practice for holding a pr
 while young critics learn (docs/adaptation.md, "The recipe study"):
 
 - a critic warm-up before any actor update (ConRFT's offline stage): the first `critic_warmup` iterations
-  train the critics alone, on the demonstrations and the first online windows;
+  (100: a fifth of the ~500 iterations a 9,000-step cell gives the learner on a two-core CPU) train the
+  critics alone, on the demonstrations and the first online windows;
 - targets that learn the return's scale at once: y = max(TD target, the window's Monte-Carlo
   return-to-go) (Cal-QL's lower bound), with returns that measure autonomous success (a takeover ends
   the attempt);
@@ -20,8 +21,8 @@ while young critics learn (docs/adaptation.md, "The recipe study"):
   windows and the policy's own autonomous successes, not its stalls, with the recorded demonstrations a
   fixed half of the demonstration rows;
 - a gate: the Q term starts only once the critics rank held-out windows (every tenth online episode,
-  never sampled) by their return (Pearson correlation >= 0.5 and AUC for the successful windows >= 0.75),
-  and then stays on.
+  never sampled; measured every 10 iterations) by their return (Pearson correlation >= 0.5 and AUC for
+  the successful windows >= 0.75), and then stays on.
 
 `apply_recipe(cfg, name)` returns `cfg` with the recipe's values (and every setting another recipe names
 back at its default), with `cfg.recipe` set to the name, so a run's config always records its recipe.
@@ -40,16 +41,16 @@ RECIPES: dict[str, dict[str, dict[str, object]]] = {
     "paper": {},
     "stable": {
         "learner": {
-            "critic_warmup": 500,
+            "critic_warmup": 100,
             "critic_updates": 3,
             "critic_input": "view_tokens",
             "target_mc_floor": True,
             "q_cap": 0.5,
             "q_through_rotation": False,
             "actor_lr": 1e-4,
-            "actor_lr_warmup": 100,
+            "actor_lr_warmup": 50,
             "bc_source": "demo",
-            "q_gate_period": 25,
+            "q_gate_period": 10,
         },
         "replay": {
             "takeover_ends_attempt": True,

@@ -18,17 +18,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import sim
 from console.bench.cpu_clock import SittingClock
 from console.run.evaluation import evaluate
-from console.run.factory import RunSpec
+from console.run.factory import RunSpec, run_config_for
 from console.run.training import Budget, open_run, train, trained_policy
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_identity
-from graft_core.config import method_config
-from graft_core.recipes import RECIPES, apply_recipe
+from graft_core.recipes import RECIPES
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
 
 METHODS = ("rl-fm", "rl-cp", "graft-union", "graft")
@@ -56,6 +55,9 @@ class SuccessBenchConfig:
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
     recipe: str = "paper"  # every cell of a folder under one recipe: its settings record it, and others are refused
+    # Run-config changes on top of the recipe, as `graft train --set` takes them ({"learner": {"lambda_q": 0.0}}):
+    # one piece of a recipe study. Recorded in every cell's settings, like the recipe's own values.
+    overrides: dict = field(default_factory=dict)
 
     @property
     def robot_minutes(self) -> float:
@@ -80,11 +82,11 @@ SETTINGS_FILE = "settings.json"  # a cell's learning settings (and its task's ve
 TASK_VERSION_KEY = "task_version"
 
 
-def learning_settings(method: str, recipe: str = "paper") -> dict:
-    """The method's learning settings under `recipe` as a cell records them: learner, replay, grounding, cache,
-    the recipe's name, the critics' architecture and the method name (not the seed, and not the rest of the
-    model, which the prior fixes)."""
-    cfg = apply_recipe(method_config(method), recipe)
+def learning_settings(method: str, recipe: str = "paper", overrides: dict | None = None) -> dict:
+    """The method's learning settings under `recipe` and `overrides` as a cell records them: learner, replay,
+    grounding, cache, the recipe's name, the critics' architecture and the method name (not the seed, and not
+    the rest of the model, which the prior fixes)."""
+    cfg = run_config_for(RunSpec(method=method, recipe=recipe, overrides=overrides or {}))
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "seed")}
     return {**settings, "critic": dataclasses.asdict(cfg.model.critic)}
 
@@ -213,7 +215,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     """Train (or resume) one cell to its budget, evaluate the frozen policy, write and return cell.json."""
     run_dir = cell_dir(cfg, task, method, seed)
     done = cell_file(cfg, task, method, seed)
-    prior, settings = prior_identity(cfg.prior_dir), learning_settings(method, cfg.recipe)
+    prior, settings = prior_identity(cfg.prior_dir), learning_settings(method, cfg.recipe, cfg.overrides)
     if done.exists():
         return checked_cell(done, prior, settings, cfg)
     clock = SittingClock()  # this sitting's wall time and CPU steal, training and evaluation together
@@ -239,6 +241,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         realtime_hz=10.0 * cfg.time_compression,
         catch_up_s=cfg.catch_up_s,
         learner_threads=cfg.learner_threads,
+        overrides=cfg.overrides,
     )
     _ensure_demos(cfg, task)
     run, budget = open_run(run_dir, spec, Budget(env_steps=cfg.budget_steps))
@@ -338,7 +341,7 @@ def finished_cells(cfg: SuccessBenchConfig) -> list[dict]:
             for method in cfg.methods:
                 path = cell_file(cfg, task, method, seed)
                 if path.exists():
-                    cells.append(checked_cell(path, prior, learning_settings(method, cfg.recipe), cfg))
+                    cells.append(checked_cell(path, prior, learning_settings(method, cfg.recipe, cfg.overrides), cfg))
     return cells
 
 

@@ -184,6 +184,13 @@ def _pacing(cfg: SuccessBenchConfig) -> str:
     return "every step at least a period after the last (step-paced)."
 
 
+def _recipe(cfg: SuccessBenchConfig) -> str:
+    from graft_core.overrides import dotted
+
+    changes = ", ".join(f"{k}={v}" for k, v in dotted(cfg.overrides).items())
+    return f" Recipe: `{cfg.recipe}`" + (f" with {changes}." if changes else ".")
+
+
 def compute_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     """What each cell actually got: learner updates and the control-loop rate reached, mean over seeds."""
     grouped = _by_method_task(cfg, cells)
@@ -261,7 +268,8 @@ def write_report(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
         [
             f"{len(cells)} of {total} cells finished. Budget: {cfg.budget_steps} env steps per cell = "
             f"{cfg.robot_minutes:.1f} robot minutes at 10 Hz, sim at up to {cfg.time_compression:g}x real time, "
-            + _pacing(cfg),
+            + _pacing(cfg)
+            + _recipe(cfg),
             markdown_table(cfg, cells),
             grounding_table(cfg, cells),
             compute_table(cfg, cells),

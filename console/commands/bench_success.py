@@ -37,12 +37,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="paper",
         help="the cells' RL recipe (paper: the committed Table 1's; stable: give it its own --out)",
     )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="change one run setting on top of the recipe, as graft train --set (one piece of a recipe study; "
+        "give it its own --out)",
+    )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table and curves")
 
 
 def run(args: argparse.Namespace) -> int:
     from console.bench.success import SuccessBenchConfig, check_config, finished_cells, quick_config, run_all
     from console.bench.success_report import write_report
+    from console.commands.train import parse_overrides
 
     if args.quick:
         cfg = quick_config(args.out or QUICK_OUT)
@@ -55,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
             catch_up_s=args.catch_up_s,
             eval_episodes=args.eval_episodes,
             recipe=args.recipe,
+            overrides=parse_overrides(args.set, "graft bench success"),
         )
         if args.tasks:
             cfg = dataclasses.replace(cfg, tasks=tuple(args.tasks))

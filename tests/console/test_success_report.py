@@ -367,3 +367,23 @@ def test_a_resumed_bench_reports_every_finished_cell_and_only_after_cells_it_tra
     # Two cells trained in this sitting, so two reports; the first already holds the late finished cell.
     assert [len(r) for r in reports] == [3, 4]
     assert ("graft", 1) in [(c["method"], c["seed"]) for c in reports[0]]
+
+
+def test_a_study_piece_set_on_top_of_the_recipe_is_recorded_reported_and_kept_apart(tmp_path, capsys):
+    plain = _cfg(tmp_path, seeds=(0,), recipe="stable")
+    piece = dataclasses.replace(plain, overrides={"learner": {"lambda_q": 0.0}})
+    settings = learning_settings("graft", "stable", piece.overrides)
+    assert settings["learner"]["lambda_q"] == 0.0 and settings["recipe"] == "stable"
+    assert settings["learner"]["critic_warmup"] == learning_settings("graft", "stable")["learner"]["critic_warmup"]
+    folder = _cell_folder(piece, "liquid_transfer", "graft")
+    cell = {**_cell("graft", "liquid_transfer", 0, 1, 0.1), **prior_identity(piece.prior_dir), "settings": settings}
+    (folder / "cell.json").write_text(json.dumps(cell))
+    assert finished_cells(piece) == [cell]
+    with pytest.raises(RuntimeError, match=r"other learning settings \(learner.lambda_q\)"):
+        finished_cells(plain)  # the recipe without the piece does not take the piece's cell
+    assert "Recipe: `stable` with learner.lambda_q=0.0." in write_report(piece, finished_cells(piece))
+    args = ["bench", "success", "--out", str(tmp_path), "--methods", "rl-cp", "graft", "--tasks", "liquid_transfer"]
+    assert main([*args, "--seeds", "0", "--recipe", "stable", "--set", "learner.lambda_q=0", "--report-only"]) == 0
+    assert "1 of 2 cells finished" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="unknown setting 'learner.lamda_q'"):
+        main([*args, "--recipe", "stable", "--set", "learner.lamda_q=0", "--report-only"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from graft_core.config import method_config
-from graft_core.overrides import apply_overrides, merged, nested
+from graft_core.overrides import apply_overrides, dotted, merged, nested
 
 
 def test_overrides_reach_their_fields_at_any_depth_and_nothing_else():
@@ -41,3 +41,5 @@ def test_nested_and_merged():
         nested({"a..b": 1})
     base = {"a": {"b": 1, "c": 2}}
     assert merged(base, {"a": {"c": 3}, "d": 4}) == {"a": {"b": 1, "c": 3}, "d": 4} and base["a"]["c"] == 2
+    assert dotted({"a": {"b": {"c": 1}, "d": 2}, "e": 3}) == {"a.b.c": 1, "a.d": 2, "e": 3}
+    assert nested(dotted({"model": {"critic": {"hidden": 512}}})) == {"model": {"critic": {"hidden": 512}}}
