@@ -51,6 +51,10 @@ class SuccessBenchConfig:
     # Lost time the control loop may make up (schedule.RateSchedule): a replan's sampling overruns its period,
     # and a sim clock, unlike a robot, can run the next steps back to back to keep its 10 Hz x compression.
     catch_up_s: float = 1.0
+    # None: the learner runs free beside the loop (the protocol). A number: the loop also waits whenever the
+    # learner has fewer than this many updates per env step, so a cell's learning does not depend on what
+    # else the machine runs (a recipe study's pieces are compared at equal updates).
+    updates_per_env_step: float | None = None
     eval_episodes: int = 50
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
@@ -141,6 +145,7 @@ def protocol(cfg: SuccessBenchConfig, task: str) -> dict:
         "budget_steps": cfg.budget_steps,
         "time_compression": cfg.time_compression,
         "catch_up_s": cfg.catch_up_s,
+        "updates_per_env_step": cfg.updates_per_env_step,
         "eval_episodes": cfg.eval_episodes,
         "task_version": sim.TASKS[task].version,
     }
@@ -153,6 +158,7 @@ def check_finished_protocol(path: Path, cell: dict, cfg: SuccessBenchConfig) -> 
         "budget_steps": (cell.get("budget") or {}).get("env_steps"),
         "time_compression": cell.get("time_compression"),
         "catch_up_s": cell.get("catch_up_s", 0.0),
+        "updates_per_env_step": cell.get("paced_updates_per_env_step"),  # cells from before: free-running
         "eval_episodes": cell.get("eval_episodes"),
         "task_version": cell.get("task_version", 1),  # cells from before tasks had versions: version 1
     }
@@ -173,6 +179,7 @@ def check_started_protocol(run_dir: Path, task_version: int, cfg: SuccessBenchCo
         hz = saved.get("realtime_hz")
         recorded["time_compression"] = None if hz is None else hz / 10.0
         recorded["catch_up_s"] = saved.get("catch_up_s", 0.0)
+        recorded["updates_per_env_step"] = saved.get("updates_per_env_step")
     current = protocol(cfg, task)
     _refuse_other_protocol(run_dir, recorded, {k: current[k] for k in recorded})
 
@@ -240,6 +247,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         simulated_human=True,
         realtime_hz=10.0 * cfg.time_compression,
         catch_up_s=cfg.catch_up_s,
+        updates_per_env_step=cfg.updates_per_env_step,
         learner_threads=cfg.learner_threads,
         overrides=cfg.overrides,
     )
@@ -274,6 +282,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "budget": dataclasses.asdict(budget),
         "time_compression": cfg.time_compression,
         "catch_up_s": cfg.catch_up_s,
+        "paced_updates_per_env_step": cfg.updates_per_env_step,
         "task_version": version,
         "machine": machine_summary(),
         "sitting": {**clock.summary(), "resumed": resumed},
@@ -328,6 +337,8 @@ def check_config(cfg: SuccessBenchConfig) -> None:
         raise ValueError("seeds, a positive budget, time compression and eval episode count are required")
     if cfg.recipe not in RECIPES:
         raise ValueError(f"unknown recipe {cfg.recipe!r}; choose from {sorted(RECIPES)}")
+    if cfg.updates_per_env_step is not None and cfg.updates_per_env_step <= 0:
+        raise ValueError(f"updates_per_env_step must be positive (or None: free), got {cfg.updates_per_env_step}")
     if cfg.catch_up_s < 0:
         raise ValueError(f"catch_up_s must be 0 or more, got {cfg.catch_up_s}")
 

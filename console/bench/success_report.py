@@ -180,8 +180,12 @@ def _sitting_summary(cells: list[dict]) -> str:
 
 def _pacing(cfg: SuccessBenchConfig) -> str:
     if cfg.catch_up_s > 0:
-        return f"the loop making up to {cfg.catch_up_s:g} s of lost time (caught-up pacing)."
-    return "every step at least a period after the last (step-paced)."
+        text = f"the loop making up to {cfg.catch_up_s:g} s of lost time (caught-up pacing)"
+    else:
+        text = "every step at least a period after the last (step-paced)"
+    if cfg.updates_per_env_step is None:
+        return text + "."
+    return text + f", and waiting for the learner below {cfg.updates_per_env_step:g} updates per env step."
 
 
 def _recipe(cfg: SuccessBenchConfig) -> str:

@@ -31,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="seconds of lost time the control loop may make up by stepping back to back (0: step-paced)",
     )
+    parser.add_argument(
+        "--updates-per-step",
+        type=float,
+        default=None,
+        help="also hold the loop whenever the learner has fewer updates per env step than this (default: the "
+        "learner runs free); a study's cells then learn alike whatever else the machine runs",
+    )
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument(
         "--recipe",
@@ -62,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
             budget_steps=args.budget_steps,
             time_compression=args.time_compression,
             catch_up_s=args.catch_up_s,
+            updates_per_env_step=args.updates_per_step,
             eval_episodes=args.eval_episodes,
             recipe=args.recipe,
             overrides=parse_overrides(args.set, "graft bench success"),

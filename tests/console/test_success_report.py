@@ -267,6 +267,7 @@ def test_a_cell_made_under_another_budget_sim_speed_pacing_or_evaluation_is_refu
         ({"budget": {"env_steps": 1_500, "minutes": None}}, r"budget_steps 1500 \(now 27000\)"),
         ({"time_compression": 4.0}, r"time_compression 4.0 \(now 8.0\)"),
         ({"catch_up_s": 0.0}, r"catch_up_s 0.0 \(now 1.0\)"),
+        ({"paced_updates_per_env_step": 0.05}, r"updates_per_env_step 0.05 \(now None\)"),
         ({"eval_episodes": 5}, r"eval_episodes 5 \(now 50\)"),
     ):
         (folder / "cell.json").write_text(json.dumps({**same, **other}))
@@ -282,6 +283,12 @@ def test_a_cell_made_under_another_budget_sim_speed_pacing_or_evaluation_is_refu
     with pytest.raises(RuntimeError, match=r"catch_up_s 0.0 \(now 1.0\)"):
         run_cell(cfg, "liquid_transfer", "graft", 0, progress=False)
     assert run_cell(dataclasses.replace(cfg, catch_up_s=0.0), "liquid_transfer", "graft", 0, progress=False)
+    # A cell whose loop waited for the learner belongs to a table of its own pacing only.
+    paced = {**same, "paced_updates_per_env_step": 0.05}
+    (folder / "cell.json").write_text(json.dumps(paced))
+    assert run_cell(dataclasses.replace(cfg, updates_per_env_step=0.05), "liquid_transfer", "graft", 0, progress=False)
+    with pytest.raises(ValueError, match="updates_per_env_step must be positive"):
+        check_config(dataclasses.replace(cfg, updates_per_env_step=0.0))
 
 
 def test_an_interrupted_cell_resumes_only_under_the_budget_sim_speed_and_pacing_it_started_with(tmp_path):
