@@ -7,6 +7,11 @@ every configuration, and for cache on it continues until the cache holds 99% of 
 cache fills lazily, from the learner's own misses). "Total learner (s)" covers warm-up and steady steps.
 A "resident" row holds every frame's prefix output in fp32 memory ahead of time (computed before the
 clock starts): the ceiling any cache can reach.
+
+With `backbone` a PaliGemma (console/bench/backbone.py: pi0's shapes with random weights, or a local
+checkpoint) the same rows are timed on it, with pi0's action expert widths; its replay may be made smaller
+(`online_windows`, `demos`, `demo_length`) so that a CPU can warm the cache in minutes, and the cache is
+sized to hold the whole replay whatever a frame's size.
 """
 
 from __future__ import annotations
@@ -19,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from console.bench.backbone import BackboneChoice
 from graft_core.config import RunConfig, method_config
 from graft_core.learner import Learner
-from graft_core.model.policy import GraftPolicy
 from graft_core.prefix_source import FreshPrefix, ResidentPrefix
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.synthetic import synthetic_episode
@@ -33,6 +38,8 @@ PAPER_STEADY_STEPS_PER_S = {
     ("rl-cp", "on"): 21.960,
 }
 PAPER_SPEEDUPS = {"fm_cache": 3.17, "cp_cache": 9.94, "cp_vs_fm_cached": 3.49}
+# The cache's speed-ups at pi0's size by FLOP count (docs/research/benchmarks.md): what the PaliGemma rows test.
+PROJECTED_PI0_SPEEDUPS = {"fm_cache": 6.6, "cp_cache": 55.0}
 ONLINE_WINDOWS = 946  # replay chunks in the paper's measurement
 DEMOS = 10
 WARMUP_STEPS = 3  # first-touch and allocator effects, for every configuration
@@ -52,37 +59,65 @@ class BenchRow:
     steady_hit_rate: float | None
 
 
-def build_buffers(cfg: RunConfig, seed: int = 0, demo_length: int = 80) -> ReplayBuffers:
-    """946 online windows (11 successful episodes of 86 steps) and 10 demonstrations."""
+@dataclass(frozen=True)
+class ReplayShape:
+    """The synthetic replay timed: online windows in episodes of 86 steps (the last one shorter), and
+    demonstrations of `demo_length` steps."""
+
+    online_windows: int = ONLINE_WINDOWS
+    demos: int = DEMOS
+    demo_length: int = 80
+
+
+PAPER_REPLAY = ReplayShape()
+EMBEDDED = BackboneChoice()
+
+
+def build_buffers(cfg: RunConfig, seed: int = 0, shape: ReplayShape | None = None) -> ReplayBuffers:
+    """`shape.online_windows` online windows (946: 11 successful episodes of 86 steps) and the demonstrations."""
+    shape = shape or PAPER_REPLAY
     rng = np.random.default_rng(seed)
     buffers = ReplayBuffers.from_run_config(cfg)
     prefix_cfg = cfg.model.prefix
-    for i in range(DEMOS):
-        buffers.add_demonstration(synthetic_episode(f"demo{i}", demo_length, prefix_cfg, rng, demonstration=True))
-    per_episode, episodes = 86, ONLINE_WINDOWS // 86
-    for i in range(episodes):
-        buffers.add_online_episode(synthetic_episode(f"online{i}", per_episode, prefix_cfg, rng))
-    assert buffers.num_online == ONLINE_WINDOWS, buffers.num_online
+    for i in range(shape.demos):
+        buffers.add_demonstration(synthetic_episode(f"demo{i}", shape.demo_length, prefix_cfg, rng, demonstration=True))
+    per_episode, left, i = 86, shape.online_windows, 0
+    while left > 0:
+        length = min(per_episode, left)
+        buffers.add_online_episode(synthetic_episode(f"online{i}", length, prefix_cfg, rng))
+        left, i = left - length, i + 1
+    assert buffers.num_online == shape.online_windows, buffers.num_online
     return buffers
 
 
-def run_config(method: str, cache: str, steps: int, batch_size: int, seed: int = 0) -> BenchRow:
+def run_config(
+    method: str,
+    cache: str,
+    steps: int,
+    batch_size: int,
+    seed: int = 0,
+    backbone: BackboneChoice = EMBEDDED,
+    replay: ReplayShape = PAPER_REPLAY,
+) -> BenchRow:
     base = method_config(method)
+    policy, model_cfg = backbone.policy(base.model, seed)
     cfg = dataclasses.replace(
         base,
         seed=seed,
+        model=model_cfg,
         cache=dataclasses.replace(base.cache, enabled=cache == "on"),
         replay=dataclasses.replace(base.replay, batch_size=batch_size),
         learner=dataclasses.replace(base.learner, publish_period=10**9),
     )
-    torch.manual_seed(seed)
-    policy = GraftPolicy(cfg.model)
-    buffers = build_buffers(cfg, seed)
+    buffers = build_buffers(cfg, seed, replay)
+    if backbone.backbone != "embedded":  # a frame's prefix states may be megabytes: hold the whole replay
+        whole = dataclasses.replace(cfg.cache, budget_mb=2**20, frames=len(buffers.frames))
+        cfg = dataclasses.replace(cfg, cache=whole)
     source = None
     if cache == "resident":
         keys = list(buffers.frames.keys())
-        source = ResidentPrefix(FreshPrefix(policy, buffers.frames), keys)
-    learner = Learner(policy, buffers, cfg, prefix_source=source)
+        source = ResidentPrefix(FreshPrefix(policy, buffers.frames, backbone.device), keys)
+    learner = Learner(policy, buffers, cfg, prefix_source=source, device=backbone.device)
     kv_cache = getattr(learner.prefix_source, "cache", None)
     num_frames = len(buffers.frames)
     start = time.perf_counter()
@@ -113,13 +148,21 @@ def run_config(method: str, cache: str, steps: int, batch_size: int, seed: int =
     )
 
 
-def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, seed: int = 0, on_row=None) -> dict:
+def run_learner_benchmark(
+    steps: int,
+    batch_size: int = 64,
+    threads: int = 2,
+    seed: int = 0,
+    on_row=None,
+    backbone: BackboneChoice = EMBEDDED,
+    replay: ReplayShape = PAPER_REPLAY,
+) -> dict:
     """All six configurations; `on_row(BenchRow)` is called as each one finishes."""
     torch.set_num_threads(threads)
     rows = []
     for method in ("rl-fm", "rl-cp"):
         for cache in ("off", "on", "resident"):
-            rows.append(run_config(method, cache, steps, batch_size, seed))
+            rows.append(run_config(method, cache, steps, batch_size, seed, backbone, replay))
             if on_row is not None:
                 on_row(rows[-1])
     by = {(r.method, r.cache): r for r in rows}
@@ -135,15 +178,23 @@ def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, se
     ceiling_ratio = {
         m: by[(m, "on")].steady_s_per_step / by[(m, "resident")].steady_s_per_step for m in ("rl-fm", "rl-cp")
     }
-    return {
+    result = {
         "steps": steps,
         "batch_size": batch_size,
         "threads": threads,
-        "online_windows": ONLINE_WINDOWS,
+        "backbone": backbone.label,
+        "device": backbone.device,
+        "replay": dataclasses.asdict(replay),
+        "online_windows": replay.online_windows,
         "rows": [dataclasses.asdict(r) for r in rows],
         "speedups": speedups,
         "paper_speedups": PAPER_SPEEDUPS,
         "cache_on_over_resident": ceiling_ratio,
+    }
+    if backbone.backbone != "embedded":
+        return {**result, "projected_pi0_speedups": PROJECTED_PI0_SPEEDUPS}
+    return {
+        **result,
         "targets": {
             "cache_on_within_1.15x_of_resident": all(v <= 1.15 for v in ceiling_ratio.values()),
             "cp_cached_3x_fm_cached": speedups["cp_vs_fm_cached"] >= 3.0,
@@ -153,9 +204,12 @@ def run_learner_benchmark(steps: int, batch_size: int = 64, threads: int = 2, se
 
 
 def format_learner_table(result: dict) -> str:
+    replay = result.get("replay", {"demos": DEMOS})
     lines = [
-        f"Learner throughput: batch {result['batch_size']}, {result['steps']} steps, {result['threads']} threads, "
-        f"{result['online_windows']} online windows + {DEMOS} demonstrations; total = warm-up + steady steps",
+        f"Learner throughput ({result.get('backbone', 'embedded')} prefix on {result.get('device', 'cpu')}): "
+        f"batch {result['batch_size']}, {result['steps']} steps, {result['threads']} threads, "
+        f"{result['online_windows']} online windows + {replay['demos']} demonstrations; "
+        "total = warm-up + steady steps",
         f"{'Policy formulation':<20}{'Prefix KV cache':<17}{'warm-up':>8}{'Total learner (s)':>18}"
         f"{'Steady (steps/s)':>18}{'Steady (s/step)':>17}{'hit rate':>10}{'paper steps/s':>15}",
     ]
@@ -168,14 +222,16 @@ def format_learner_table(result: dict) -> str:
             f"{r['steady_s_per_step']:>17.4f}{hit:>10}{'' if paper is None else f'{paper:.3f}':>15}"
         )
     s, p = result["speedups"], result["paper_speedups"]
+    projected = result.get("projected_pi0_speedups", {})
+    beside = {k: f"; pi0 by FLOP count {projected[k]:g}x" if k in projected else "" for k in ("fm_cache", "cp_cache")}
     lines += [
         "",
-        f"RL-FM cache on / off:        {s['fm_cache']:.2f}x (paper {p['fm_cache']}x)",
-        f"RL-CP cache on / off:        {s['cp_cache']:.2f}x (paper {p['cp_cache']}x)",
+        f"RL-FM cache on / off:        {s['fm_cache']:.2f}x (paper {p['fm_cache']}x{beside['fm_cache']})",
+        f"RL-CP cache on / off:        {s['cp_cache']:.2f}x (paper {p['cp_cache']}x{beside['cp_cache']})",
         f"RL-CP vs RL-FM, cache on:    {s['cp_vs_fm_cached']:.2f}x (paper {p['cp_vs_fm_cached']}x)",
         "cache on / resident (s/step): "
         + ", ".join(f"{m} {v:.3f}x" for m, v in result["cache_on_over_resident"].items())
         + " (target <= 1.15x)",
     ]
-    lines += [f"target {name}: {'met' if ok else 'NOT met'}" for name, ok in result["targets"].items()]
+    lines += [f"target {name}: {'met' if ok else 'NOT met'}" for name, ok in result.get("targets", {}).items()]
     return "\n".join(lines)

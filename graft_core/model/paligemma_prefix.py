@@ -31,7 +31,7 @@ from graft_core.types import ObsBatch, PrefixOutput
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model", "tokenizer_config.json")
 
 
-def _transformers():
+def require_transformers():
     try:
         import transformers
     except ImportError as err:  # the optional extra is not installed
@@ -194,7 +194,7 @@ class PaliGemmaPrefix(PrefixEncoder):
     @classmethod
     def from_config(cls, paligemma_config, cfg: PrefixConfig, **kwargs) -> PaliGemmaPrefix:
         """Random weights (tests, shapes): a PaliGemmaConfig."""
-        transformers = _transformers()
+        transformers = require_transformers()
         return cls(transformers.PaliGemmaForConditionalGeneration(paligemma_config), cfg, **kwargs)
 
     @classmethod
@@ -203,7 +203,7 @@ class PaliGemmaPrefix(PrefixEncoder):
     ) -> PaliGemmaPrefix:
         """A PaliGemma checkpoint in the transformers layout (config.json + safetensors) in a local folder;
         its tokenizer too when the folder has one."""
-        transformers = _transformers()
+        transformers = require_transformers()
         folder = Path(folder)
         if not (folder / "config.json").is_file():
             raise FileNotFoundError(f"{folder}: no config.json of a PaliGemma checkpoint")
@@ -228,7 +228,7 @@ class PaliGemmaPrefix(PrefixEncoder):
         architecture is read from the weights' shapes (with pi0's head sizes)."""
         from graft_core.model.pi0_weights import infer_paligemma_config, load_pi0_prefix_into, read_pi0_prefix_state
 
-        transformers = _transformers()
+        transformers = require_transformers()
         state = read_pi0_prefix_state(folder)
         if paligemma_config is None:
             paligemma_config = infer_paligemma_config(state)
@@ -245,7 +245,7 @@ def load_tokenizer(folder: str | Path):
     folder = Path(folder)
     if not any((folder / name).is_file() for name in TOKENIZER_FILES):
         return None
-    return _transformers().AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
+    return require_transformers().AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
 
 
 def load_backbone(folder: str | Path, cfg: PrefixConfig, **kwargs) -> PaliGemmaPrefix:
@@ -269,7 +269,7 @@ def backbone_grid(folder: str | Path) -> tuple[int, int]:
     """(image size, patch size) of a local backbone's vision tower, read without loading its weights."""
     folder = Path(folder)
     if _is_transformers_folder(folder):
-        vision = _transformers().AutoConfig.from_pretrained(str(folder), local_files_only=True).vision_config
+        vision = require_transformers().AutoConfig.from_pretrained(str(folder), local_files_only=True).vision_config
         return vision.image_size, vision.patch_size
     from graft_core.model.pi0_weights import PALIGEMMA_MARK, weight_files
 
