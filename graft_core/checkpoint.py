@@ -10,6 +10,11 @@ starts from the same prefix weights:
 - rl-fm: prefix + flow head;
 - rl-cp: prefix + consistency head (trained with and without anchor tokens, so it works without);
 - graft-union, graft: prefix + consistency head + anchors.
+
+A prefix trained here (the embedded one) is stored with the rest. A pretrained backbone (PaliGemma, pi0)
+is not: it stays in its own folder, which the config names (`prefix.backbone_path`), and loading builds
+it from there (or from `backbone_path=`, where the folder lives on this machine); every other weight is
+checked as usual.
 """
 
 from __future__ import annotations
@@ -29,8 +34,7 @@ from graft_core.config import ModelConfig, method_config
 from graft_core.model.action_expert import ActionExpert
 from graft_core.model.anchors import ViewAnchors
 from graft_core.model.heads import ConsistencyHead, FlowMatchingHead
-from graft_core.model.policy import GraftPolicy
-from graft_core.model.prefix import TinyVLMPrefix
+from graft_core.model.policy import GraftPolicy, build_prefix
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -194,9 +198,37 @@ def read_checkpoint(directory: str | Path, kind: str | None = None) -> tuple[dic
     return state, model_cfg, config
 
 
+def external_backbone(cfg: ModelConfig) -> bool:
+    """Whether the prefix is a pretrained backbone loaded from its own folder, whose weights checkpoints
+    leave out (the embedded prefix is trained here and stored)."""
+    return cfg.prefix.backbone != "embedded"
+
+
+def stored_state(module: nn.Module) -> dict[str, Tensor]:
+    """What a checkpoint of `module` (a PriorModel or GraftPolicy) holds: its state dict, less the prefix's
+    weights when the prefix is an external backbone."""
+    state = module.state_dict()
+    if external_backbone(module.cfg):
+        state = {k: v for k, v in state.items() if not k.startswith("prefix.")}
+    return state
+
+
+def with_backbone_path(cfg: ModelConfig, backbone_path: str | Path | None) -> ModelConfig:
+    """`cfg` with its external backbone found in `backbone_path` (None or "": where the config says)."""
+    if not backbone_path:
+        return cfg
+    if not external_backbone(cfg):
+        raise ValueError(
+            f"this model's prefix is the embedded one, trained into its checkpoint; {backbone_path} "
+            "would not be used (pretrain a prior on a backbone with graft pretrain --backbone paligemma)"
+        )
+    return dataclasses.replace(cfg, prefix=dataclasses.replace(cfg.prefix, backbone_path=str(backbone_path)))
+
+
 def load_state_checked(module: nn.Module, state: dict[str, Tensor], path: str | Path) -> None:
-    """Load `state` into `module` (cast to its dtype), listing missing, unexpected and mis-shaped tensors."""
-    own = module.state_dict()
+    """Load `state` into `module` (cast to its dtype), listing missing, unexpected and mis-shaped tensors.
+    An external backbone's weights are the module's own (`stored_state`), not looked for in `state`."""
+    own = stored_state(module)
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     mismatched = [
@@ -213,7 +245,7 @@ def load_state_checked(module: nn.Module, state: dict[str, Tensor], path: str | 
         if mismatched:
             parts.append(f"shape mismatch (checkpoint vs model) {mismatched[:3]}")
         raise CheckpointError(path, "weights do not fit the model: " + "; ".join(parts))
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=not external_backbone(module.cfg))
 
 
 # ----- the prior -------------------------------------------------------------------------------------------
@@ -223,7 +255,7 @@ class PriorModel(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.prefix = TinyVLMPrefix(cfg.prefix)
+        self.prefix = build_prefix(cfg.prefix)  # the embedded prefix, or a backbone from its folder (frozen)
         self.anchors = ViewAnchors(cfg.anchors, self.prefix.views, self.prefix.width, cfg.expert.width)
         flow_cfg = dataclasses.replace(cfg.expert, head="flow")
         cm_cfg = dataclasses.replace(cfg.expert, head="consistency")
@@ -240,13 +272,14 @@ def save_prior(
     directory: str | Path, prior: PriorModel, meta: dict | None = None, dtype: torch.dtype | None = None
 ) -> Path:
     """Write a prior checkpoint; `dtype=torch.bfloat16` halves the shipped file."""
-    return save_checkpoint(directory, prior.state_dict(), prior_config(prior.cfg), PRIOR_KIND, meta, dtype)
+    return save_checkpoint(directory, stored_state(prior), prior_config(prior.cfg), PRIOR_KIND, meta, dtype)
 
 
-def load_prior(directory: str | Path = DEFAULT_PRIOR_DIR) -> PriorModel:
-    """The PriorModel of a prior checkpoint, weights in float32."""
+def load_prior(directory: str | Path = DEFAULT_PRIOR_DIR, backbone_path: str | Path | None = None) -> PriorModel:
+    """The PriorModel of a prior checkpoint, weights in float32 (an external backbone from its folder, or
+    from `backbone_path`)."""
     state, model_cfg, _ = read_checkpoint(directory, kind=PRIOR_KIND)
-    prior = PriorModel(model_cfg)
+    prior = PriorModel(with_backbone_path(model_cfg, backbone_path))
     load_state_checked(prior, state, Path(directory) / WEIGHTS_FILE)
     return prior
 
@@ -279,10 +312,13 @@ def policy_state_from_prior(prior_state: dict[str, Tensor], cfg: ModelConfig) ->
     return state
 
 
-def policy_from_prior(prior_dir: str | Path = DEFAULT_PRIOR_DIR, method: str = "graft") -> GraftPolicy:
-    """The method's GraftPolicy initialised from the prior (prefix frozen, as adaptation needs)."""
+def policy_from_prior(
+    prior_dir: str | Path = DEFAULT_PRIOR_DIR, method: str = "graft", backbone_path: str | Path | None = None
+) -> GraftPolicy:
+    """The method's GraftPolicy initialised from the prior (prefix frozen, as adaptation needs); an external
+    backbone is loaded from its folder, or from `backbone_path`."""
     state, prior_cfg, _ = read_checkpoint(prior_dir, kind=PRIOR_KIND)
-    cfg = method_model_config(prior_cfg, method)
+    cfg = method_model_config(with_backbone_path(prior_cfg, backbone_path), method)
     policy = GraftPolicy(cfg)
     load_state_checked(policy, policy_state_from_prior(state, cfg), Path(prior_dir) / WEIGHTS_FILE)
     return policy

@@ -13,6 +13,8 @@ from graft_core.checkpoint import (
     load_state_checked,
     read_checkpoint,
     save_checkpoint,
+    stored_state,
+    with_backbone_path,
 )
 from graft_core.model.policy import GraftPolicy
 
@@ -23,17 +25,19 @@ TRAINING_ONLY_SECTIONS = ("critic",)  # model config sections the deployed polic
 
 
 def export_policy(policy: GraftPolicy, out_dir: str | Path, meta: dict | None = None) -> Path:
-    """Write the policy's full weights (prefix included) and config to `out_dir`; the config leaves out the
-    critics' section. A loaded policy's `cfg.critic` is then the default, which no policy reads: a learner
-    is built from a run's prior and settings, never from a deployed folder."""
+    """Write the policy's full weights (the prefix included, unless it is an external backbone, which stays
+    in its folder) and config to `out_dir`; the config leaves out the critics' section. A loaded policy's
+    `cfg.critic` is then the default, which no policy reads: a learner is built from a run's prior and
+    settings, never from a deployed folder."""
     return save_checkpoint(
-        out_dir, policy.state_dict(), policy.cfg, POLICY_KIND, meta, drop_model_sections=TRAINING_ONLY_SECTIONS
+        out_dir, stored_state(policy), policy.cfg, POLICY_KIND, meta, drop_model_sections=TRAINING_ONLY_SECTIONS
     )
 
 
-def load_policy(directory: str | Path) -> GraftPolicy:
-    """A deployed policy folder back into a GraftPolicy (eval mode)."""
+def load_policy(directory: str | Path, backbone_path: str | Path | None = None) -> GraftPolicy:
+    """A deployed policy folder back into a GraftPolicy (eval mode); an external backbone from its folder,
+    or from `backbone_path`."""
     state, cfg, _ = read_checkpoint(directory, kind=POLICY_KIND)
-    policy = GraftPolicy(cfg)
+    policy = GraftPolicy(with_backbone_path(cfg, backbone_path))
     load_state_checked(policy, state, Path(directory) / WEIGHTS_FILE)
     return policy.eval()

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from console.commands.run_backbone import add_run_backbone_arguments, checked_run_backbone
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -29,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="SECTION.KEY=VALUE",
         help="one run setting for every run this console starts, as `graft train --set` (e.g. learner.lambda_q=0)",
     )
+    add_run_backbone_arguments(parser)
     parser.add_argument("--token", default=None, help="access token when serving other hosts (default: generated)")
     parser.add_argument("--start", action="store_true", help="start a run on the default task right away")
     parser.add_argument("--simulated-human", action="store_true", help="with --start: the scripted expert steps in")
@@ -44,9 +47,11 @@ def run(args: argparse.Namespace) -> int:
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 
     overrides = run_settings(args.overrides, args.set)
+    prior_dir = args.prior_dir or str(DEFAULT_PRIOR_DIR)
     config = ManagerConfig(
         runs_dir=Path(args.runs_dir),
-        prior_dir=args.prior_dir or str(DEFAULT_PRIOR_DIR),
+        prior_dir=prior_dir,
+        **checked_run_backbone(args, prior_dir, "graft console"),
         demos_dir=args.demos_dir,
         num_demos=args.num_demos,
         max_episode_steps=args.max_episode_steps,

@@ -101,6 +101,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--shift-pixels", type=int, default=SHIPPED_SHIFT_PIXELS, help="random-shift augmentation per view, pixels"
     )
+    parser.add_argument(
+        "--backbone",
+        choices=("embedded", "paligemma"),
+        default="embedded",
+        help="the prefix: embedded (trained here with the rest) or paligemma (a pretrained PaliGemma or pi0 "
+        "from --backbone-path, frozen; the prior then stores everything but the backbone, docs/backbone.md)",
+    )
+    parser.add_argument("--backbone-path", default=None, help="local PaliGemma / pi0 folder (never downloaded)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
         "--export", type=Path, default=None, help="also write the prior here (e.g. graft_core/assets/prior)"
@@ -201,6 +209,16 @@ def run(args: argparse.Namespace) -> int:
         keypoints=args.keypoints,
     )
     model_cfg = ModelConfig(expert=expert)
+    if (args.backbone == "paligemma") != bool(args.backbone_path):
+        raise SystemExit("graft pretrain: --backbone paligemma and --backbone-path DIR go together")
+    if args.backbone == "paligemma":
+        from graft_core.model.paligemma_prefix import paligemma_prefix_config
+
+        try:  # the grid of the backbone's vision tower: demonstrations are rendered at its input size
+            prefix = paligemma_prefix_config(model_cfg.prefix, Path(args.backbone_path).resolve())
+        except (FileNotFoundError, ImportError, ValueError) as err:
+            raise SystemExit(f"graft pretrain: {err}") from None
+        model_cfg = dataclasses.replace(model_cfg, prefix=prefix)
     demos_dir = args.demos or args.out / "demos"
     records = record_pretraining_demos(args, tasks, demos_dir, model_cfg.prefix.image_size, model_cfg.prefix.patch_size)
 

@@ -7,6 +7,7 @@ import json
 import time
 from pathlib import Path
 
+from console.commands.run_backbone import add_run_backbone_arguments, checked_run_backbone
 from graft_core.config import METHODS
 from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 
@@ -43,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --realtime-hz, seconds of lost time the loop may make up by stepping back to back "
         "(the bench: 1; 0: every step at least a period after the last, as on a robot)",
     )
+    add_run_backbone_arguments(parser)
     scale = parser.add_argument_group("several env workers (Ray, an optional extra: pip install -e '.[ray]')")
     scale.add_argument(
         "--backend", choices=("local", "ray"), default="local", help="local: one env, its learner process"
@@ -111,12 +113,16 @@ RUN_DEFINING = {
     "catch_up_s": 0.0,
     "set": [],
     "run_dir": None,
+    "backbone": None,
+    "backbone_path": None,
+    "device": "cpu",
 }
 
 
 def run(args: argparse.Namespace) -> int:
     from console.run.factory import DEFAULT_TASK, RunSpec
     from console.run.training import Budget, open_run, train
+    from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 
     if args.realtime_hz is not None and args.realtime_hz <= 0:
         raise SystemExit(f"graft train: --realtime-hz must be above 0, got {args.realtime_hz}")
@@ -162,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
             spec_kwargs["demos_dir"] = str(args.demos)
         if args.prior is not None:
             spec_kwargs["prior_dir"] = str(args.prior)
+        spec_kwargs.update(checked_run_backbone(args, spec_kwargs.get("prior_dir", DEFAULT_PRIOR_DIR), "graft train"))
         run_dir = args.run_dir or Path("runs") / f"{task}-{args.method}-s{args.seed}"
         if args.backend == "ray":
             return _train_on_ray(args, RunSpec(**spec_kwargs), run_dir)

@@ -59,6 +59,8 @@ class ManagerConfig:
     max_episode_steps: int | None = None  # None: the task's default
     overrides: dict = field(default_factory=dict)  # run-config tweaks passed to RunSpec.overrides
     learner: str = "process"  # RunSpec.learner: "thread" keeps it in this process (tests that look inside)
+    backbone_path: str = ""  # RunSpec.backbone_path: where the prior's pretrained backbone is ("": as it says)
+    device: str = "cpu"  # RunSpec.device
 
 
 @dataclass
@@ -200,6 +202,8 @@ class RunManager:
             realtime_hz=cfg.realtime_hz,
             learner=cfg.learner,
             overrides=cfg.overrides,
+            backbone_path=cfg.backbone_path,
+            device=cfg.device,
         )
         period = 1.0 / cfg.realtime_hz if cfg.realtime_hz else None
         made: dict[str, LiveEnv] = {}

@@ -17,11 +17,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
 import sim
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior, prior_identity
 from graft_core.config import ModelConfig, RunConfig, method_config
 from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
+from graft_core.model.policy import GraftPolicy
 from graft_core.overrides import apply_overrides
 from graft_core.recipes import RECIPES, apply_recipe
 from graft_core.replay.buffer import ReplayBuffers
@@ -59,6 +62,9 @@ class RunSpec:
     # where the control loop's Python starves it.
     learner: str = "process"
     overrides: dict = field(default_factory=dict)  # run-config tweaks, e.g. {"replay": {"batch_size": 32}}
+    # Where the prior's pretrained backbone (PaliGemma, pi0) lives on this machine; "": where the prior says.
+    backbone_path: str = ""
+    device: str = "cpu"  # where the actor's and the learner's policies run ("cuda", "cuda:1")
 
 
 @dataclass
@@ -87,6 +93,14 @@ def run_config_for(spec: RunSpec, prior_model: ModelConfig | None = None) -> Run
     if prior_model is not None:  # the prior's architecture, the run's critics (which the prior has not)
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(prior_model, critic=cfg.model.critic))
     return apply_overrides(cfg, spec.overrides)
+
+
+def run_policy(spec: RunSpec) -> GraftPolicy:
+    """The run's method's policy from its prior (an external backbone from `spec.backbone_path` when given),
+    on the run's device."""
+    if spec.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {spec.device!r}: torch sees no CUDA device on this machine")
+    return policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None).to(spec.device)
 
 
 def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: int) -> list:
@@ -164,7 +178,7 @@ def build_learner(spec: RunSpec, run_dir: Path, budget_steps: int | None, start:
     demonstrations and the first `start.episodes` finished episode logs (the checkpoint is restored by
     the caller)."""
     run_dir = Path(run_dir)
-    policy = policy_from_prior(spec.prior_dir, spec.method)
+    policy = run_policy(spec)
     cfg = run_config_for(spec, policy.cfg)
     episodes, errors = load_episodes(run_dir / "episodes") if (run_dir / "episodes").exists() else ([], [])
     if errors:
@@ -173,7 +187,7 @@ def build_learner(spec: RunSpec, run_dir: Path, budget_steps: int | None, start:
         raise RuntimeError(f"{run_dir} holds {len(episodes)} finished episodes; the learner was sent {start.episodes}")
     buffers = replay_from_logs(spec, run_dir, cfg, episodes[: start.episodes])
     cfg = sized_cache(cfg, expected_frames(spec, budget_steps, len(buffers.frames)))
-    return Learner(policy, buffers, cfg)
+    return Learner(policy, buffers, cfg, device=spec.device)
 
 
 PRIOR_FILE = "prior.json"  # the fingerprints of the prior a run started from
@@ -227,7 +241,7 @@ def build_run(
         spec_path.write_text(json.dumps(dataclasses.asdict(spec), indent=2))
     check_prior(run_dir, spec.prior_dir)
     run_config_for(spec)  # a bad setting is refused before the prior is loaded
-    policy = policy_from_prior(spec.prior_dir, spec.method)
+    policy = run_policy(spec)
     cfg = run_config_for(spec, policy.cfg)
     image_size = policy.cfg.prefix.image_size
     env = sim.make(spec.task, image_size=image_size, patch_size=policy.cfg.prefix.patch_size)
@@ -239,7 +253,7 @@ def build_run(
     logged_version = max((int(r["policy_version"]) for r in rows), default=0)
     if learner is None:  # made before the actor takes `policy`: a thread's learner trains its own copy
         learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)
-    actor = ChunkActor(policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed)
+    actor = ChunkActor(policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed, device=spec.device)
     person = person if person is not None else OverrideChannel()
     human = None
     if spec.simulated_human:
@@ -279,7 +293,8 @@ def make_learner_link(
         build = functools.partial(build_learner, spec, run_dir, budget_steps)
         return LearnerProcess(build, checkpoint, len(episodes), spec.learner_threads, version_floor=logged_version)
     buffers = replay_from_logs(spec, run_dir, cfg, episodes)
-    learner = Learner(copy.deepcopy(policy), buffers, sized_cache(cfg, expected_frames(spec, budget_steps, 0)))
+    cfg = sized_cache(cfg, expected_frames(spec, budget_steps, 0))
+    learner = Learner(copy.deepcopy(policy), buffers, cfg, device=spec.device)
     restore_learner(learner, checkpoint, logged_version)
     return LearnerThread(learner, spec.learner_threads, checkpoint, episodes=len(episodes))
 

@@ -32,9 +32,9 @@ from console.run.factory import (
     expected_frames,
     replay_from_logs,
     run_config_for,
+    run_policy,
     sized_cache,
 )
-from graft_core.checkpoint import policy_from_prior
 from graft_core.episode_log import load_episodes
 from graft_core.learner import Learner
 from graft_core.publisher import WeightPublisher
@@ -82,7 +82,7 @@ class LearnerServer:
 
     def __init__(self, spec: RunSpec, run_dir: str, workers: int, budget_steps: int | None) -> None:
         run_dir = Path(run_dir)
-        policy = policy_from_prior(spec.prior_dir, spec.method)
+        policy = run_policy(spec)
         cfg = run_config_for(spec, policy.cfg)
         buffers = replay_from_logs(worker_spec(spec, run_dir, 0), run_dir, cfg, [])
         self.seen: set[tuple[int, int]] = set()  # (worker, episode index) in replay
@@ -98,7 +98,7 @@ class LearnerServer:
             rows = read_metrics(folder / "metrics.jsonl") if (folder / "metrics.jsonl").exists() else []
             logged = max([logged] + [int(r["policy_version"]) for r in rows])
         cfg = sized_cache(cfg, expected_frames(spec, budget_steps, len(buffers.frames)))
-        learner = Learner(policy, buffers, cfg)
+        learner = Learner(policy, buffers, cfg, device=spec.device)
         checkpoint = run_dir / LEARNER_CHECKPOINT
         restore_learner(learner, checkpoint, logged)
         self.link = LearnerThread(learner, spec.learner_threads, checkpoint, episodes=len(self.seen))

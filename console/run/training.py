@@ -53,8 +53,8 @@ def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:
     run_dir = Path(run_dir)
     spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
     check_prior(run_dir, spec.prior_dir)
-    policy = policy_from_prior(spec.prior_dir, spec.method)
-    state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False)
+    policy = policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None)
+    state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False, map_location="cpu")
     policy.load_trainable_state_dict(state["policy"])
     return policy, spec, int(state["iteration"])
 

@@ -73,7 +73,7 @@ def restore_learner(learner, path: Path | None, version_floor: int) -> bool:
     a checkpoint was found; if so its weights are published at once, for the actor's next episode."""
     found = path is not None and Path(path).exists()
     if found:
-        learner.load_state_dict(torch.load(path, weights_only=False))
+        learner.load_state_dict(torch.load(path, weights_only=False, map_location=learner.device))
     learner.version_above(version_floor)
     if found:
         learner.publish()

@@ -62,5 +62,6 @@ def unpack_episode(packed: dict) -> EpisodeRecord:
 
 
 def shared_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Detached copies of a weight state in shared memory, so a queue hands them over without pickling."""
-    return {k: v.detach().clone().share_memory_() for k, v in state.items()}
+    """Detached CPU copies of a weight state in shared memory, so a queue hands them over without pickling
+    (the actor copies them onto its own device when it loads them)."""
+    return {k: v.detach().to("cpu", copy=True).share_memory_() for k, v in state.items()}

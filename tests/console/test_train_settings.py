@@ -102,10 +102,13 @@ def test_console_run_settings_merge_json_and_set_and_are_checked_at_launch():
 
 def test_a_run_records_its_recipe_and_keeps_the_recipes_critics_on_the_priors_model():
     from graft_core.config import method_config
+    from graft_core.recipes import RECIPES
 
     prior_model = method_config("graft").model  # a prior's model carries the paper's twin critics
     cfg = run_config_for(RunSpec(recipe="stable"), prior_model)
-    assert cfg.recipe == "stable" and cfg.model.critic.num_critics == 10 and cfg.learner.critic_warmup == 500
+    stable = RECIPES["stable"]
+    assert cfg.recipe == "stable" and cfg.model.critic.num_critics == stable["critic"]["num_critics"]
+    assert cfg.learner.critic_warmup == stable["learner"]["critic_warmup"] > 0
     assert cfg.model.expert == prior_model.expert
     paper = run_config_for(RunSpec())  # a run folder from before recipes resumes as the paper's
     assert paper.recipe == "paper" and paper.model.critic.num_critics == 2 and paper.learner.critic_warmup == 0
