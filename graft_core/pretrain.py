@@ -60,6 +60,7 @@ from graft_core.checkpoint import (
 )
 from graft_core.config import ModelConfig
 from graft_core.demos import DemoDataset, demo_dataset
+from graft_core.model.prefix import register_task_instructions
 from graft_core.precision import bf16_autocast_is_fast
 from graft_core.types import EpisodeRecord, ObsBatch
 
@@ -339,6 +340,7 @@ def pretrain(
     run_meta = json.loads(json.dumps(run_meta))  # as it reads back from the JSON on resume
 
     prior, optimizer, generator = fresh_prior(model_cfg, cfg, dataset)
+    register_task_instructions(prior.prefix, [r.observations[0]["instruction"] for r in records if r.observations])
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)
     if existing:

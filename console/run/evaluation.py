@@ -17,6 +17,7 @@ import numpy as np
 
 import sim
 from graft_core.model.policy import GraftPolicy
+from graft_core.model.prefix import register_task_instructions
 from graft_core.runtime.actor import ChunkActor
 
 
@@ -58,6 +59,7 @@ def evaluate(
     `watch(episode, env)`, if given, sees the task before every action, where an intervener would look."""
     cfg = policy.cfg.prefix
     env = sim.make(task, image_size=cfg.image_size, patch_size=cfg.patch_size)
+    register_task_instructions(policy.prefix, [env.instruction])
     if execute_steps is None:
         execute_steps = sim.TASKS[task].execute_steps
     actor = make_actor(execute_steps) if make_actor is not None else ChunkActor(policy, execute_steps, seed=seed)

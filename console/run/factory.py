@@ -25,6 +25,7 @@ from graft_core.config import ModelConfig, RunConfig, method_config
 from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
 from graft_core.model.policy import GraftPolicy
+from graft_core.model.prefix import register_task_instructions
 from graft_core.overrides import apply_overrides
 from graft_core.recipes import RECIPES, apply_recipe
 from graft_core.replay.buffer import ReplayBuffers
@@ -100,7 +101,9 @@ def run_policy(spec: RunSpec) -> GraftPolicy:
     on the run's device."""
     if spec.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {spec.device!r}: torch sees no CUDA device on this machine")
-    return policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None).to(spec.device)
+    policy = policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None).to(spec.device)
+    register_task_instructions(policy.prefix, [sim.TASKS[spec.task].instruction])
+    return policy
 
 
 def demonstrations(spec: RunSpec, run_dir: Path, image_size: int, patch_size: int) -> list:

@@ -43,6 +43,13 @@ class PrefixEncoder(nn.Module, abc.ABC):
         return token_slice.stop - token_slice.start
 
 
+def register_task_instructions(prefix: nn.Module, texts: list[str]) -> None:
+    """Give a backbone that has its own tokenizer (a PaliGemma's) the instructions it will see, so they reach
+    it as that tokenizer's ids; a prefix without one reads the observation's hashed ids as they are."""
+    if getattr(prefix, "tokenizer", None) is not None:
+        prefix.register_instructions(sorted(set(texts)))
+
+
 class PrefixLayer(nn.Module):
     """A pre-norm transformer layer that also returns its keys and values."""
 

@@ -327,3 +327,20 @@ def test_pi0_sized_weights_read_as_pi0s_architecture_and_fit_the_contract():
     layers = policy.head.expert.layers
     assert len(layers) == 18 and layers[0].kv.out_features == 2 * 1 * 256
     assert policy.anchors.q.in_features == 2048
+
+
+def test_task_instructions_reach_a_backbone_with_a_tokenizer_only():
+    from graft_core.model.prefix import register_task_instructions
+
+    cfg = tiny_run_config("graft")
+    prefix = _prefix(cfg)
+    register_task_instructions(prefix, ["open the dish"])  # no tokenizer: nothing to register, no error
+    assert prefix._instructions == {}
+
+    class WordTokenizer:
+        def __call__(self, text, add_special_tokens=True):
+            return {"input_ids": [2] + [100 + len(w) for w in text.split()] + [108]}
+
+    prefix.tokenizer = WordTokenizer()
+    register_task_instructions(prefix, ["open the dish", "open the dish", "close the lid"])
+    assert sorted(prefix._instructions.values()) == [[2, 104, 103, 104, 108], [2, 105, 103, 103, 108]]
