@@ -101,6 +101,23 @@ class _CameraClient(threading.Thread):
                     self.times.append((time.monotonic(), len(message["views"])))
 
 
+LATE_MS = 110.0  # a step period this long is a late step (the period is 100 ms)
+
+
+def late_steps(periods_ms: list[float], positions: list[int], execute_steps: int) -> dict[str, float]:
+    """Where the late periods fall: how many, how many end at one of an episode's first three steps (the
+    boundary's work: the last episode shipped, new weights loaded), and how many at a step where the actor
+    replans (every `execute_steps` steps from the episode's start, unless a person took over)."""
+    late = [pos for period, pos in zip(periods_ms, positions, strict=True) if period > LATE_MS]
+    return {
+        "late_ms": LATE_MS,
+        "late": len(late),
+        "steps": len(periods_ms),
+        "late_at_episode_start": sum(pos < 3 for pos in late),
+        "late_at_replan": sum(pos % execute_steps == 0 for pos in late),
+    }
+
+
 def _percentiles(values_ms: list[float]) -> dict[str, float]:
     arr = np.asarray(values_ms, dtype=np.float64)
     return {
@@ -181,11 +198,15 @@ def measure(args: argparse.Namespace) -> dict:
         time.sleep(2.0)
         live = manager.live
         live.step_periods.clear()
+        live.step_positions.clear()
         iteration0, t0 = learner.stats()["iteration"], time.monotonic()
         frames0 = len(cameras.times)
         time.sleep(args.seconds)
         elapsed = time.monotonic() - t0
-        periods_ms = [p * 1e3 for p in list(live.step_periods)]
+        periods_ms, positions = [p * 1e3 for p in list(live.step_periods)], list(live.step_positions)
+        n = min(len(periods_ms), len(positions))  # the loop may have stepped between the two reads
+        periods_ms, positions = periods_ms[:n], positions[:n]
+        execute_steps = manager.run.runtime.actor.execute_steps
         frames = cameras.times[frames0:]
         iterations = learner.stats()["iteration"] - iteration0
 
@@ -222,6 +243,7 @@ def measure(args: argparse.Namespace) -> dict:
         "image_size": image_size,
         "seconds": elapsed,
         "control": {"rate_hz": len(periods_ms) / (sum(periods_ms) / 1e3), **_percentiles(periods_ms)},
+        "late_steps": late_steps(periods_ms, positions, execute_steps),
         "learner_steps_per_s": iterations / elapsed,
         "standalone_steps_per_s": alone,
         "ratio_to_standalone": iterations / elapsed / alone,
@@ -248,6 +270,12 @@ def run(args: argparse.Namespace) -> int:
         ("take over -> first h=1 step p99 (ms)", takeover["p99_ms"], f"< {TARGET_TAKEOVER_MS:g}"),
         ("take over -> first h=1 step max (ms)", takeover["max_ms"], ""),
         ("camera + overlay stream (frames/s per view)", stream["frames_per_s_per_view"], f">= {TARGET_FPS:g}"),
+    ]
+    late = figures["late_steps"]
+    rows += [
+        (f"late steps (period > {late['late_ms']:g} ms)", late["late"], f"of {late['steps']}"),
+        ("... of them at an episode's first 3 steps", late["late_at_episode_start"], ""),
+        ("... of them at a replanning step", late["late_at_replan"], ""),
     ]
     print(
         f"graft bench console: {figures['task']}, {figures['method']}, {figures['prior_note']}, "

@@ -101,6 +101,9 @@ class LiveEnv:
         self._next_tick: float | None = None
         self._last_step_start: float | None = None
         self.step_periods: collections.deque[float] = collections.deque(maxlen=600)  # s between step starts
+        # Beside each period, the step's index in its episode (0: its first step): where late steps fall.
+        self.step_positions: collections.deque[int] = collections.deque(maxlen=600)
+        self._episode_step = 0
         self.step_log: collections.deque[tuple[float, int]] = collections.deque(maxlen=50)  # (monotonic, seq)
 
     def __getattr__(self, name: str) -> Any:
@@ -167,6 +170,7 @@ class LiveEnv:
             self._ended = False
         self._last_step_start = None
         self._last_gripper = None
+        self._episode_step = 0
         self._publish(obs)
         return obs, info
 
@@ -179,7 +183,9 @@ class LiveEnv:
         now = time.monotonic()
         if self._last_step_start is not None:
             self.step_periods.append(now - self._last_step_start)
+            self.step_positions.append(self._episode_step)
         self._last_step_start = now
+        self._episode_step += 1
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._last_gripper = float(np.asarray(action, dtype=np.float64).reshape(-1)[6])
         with self._lock:

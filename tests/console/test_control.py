@@ -222,8 +222,31 @@ def test_live_frames_count_episodes():
     assert live.frame.episode == first + 1
 
 
-# ----- 8b: a verdict judges the running episode, and its fate is recorded ----------------------------------
 STEP = np.zeros(7, np.float32)
+
+
+def test_each_step_period_is_recorded_with_its_steps_place_in_the_episode():
+    from console.commands.bench_console import late_steps
+
+    live = LiveEnv(FakeTask(), None)
+    live.reset(seed=0)
+    for _ in range(3):
+        live.step(STEP)
+    live.reset(seed=1)  # the gap across a reset is no control period
+    for _ in range(2):
+        live.step(STEP)
+    assert list(live.step_positions) == [1, 2, 1] and len(live.step_periods) == 3
+    figures = late_steps([100.0, 130.0, 150.0, 100.0, 111.0], [1, 2, 3, 10, 20], execute_steps=10)
+    assert figures == {
+        "late_ms": 110.0,
+        "late": 3,
+        "steps": 5,
+        "late_at_episode_start": 1,
+        "late_at_replan": 1,
+    }
+
+
+# ----- 8b: a verdict judges the running episode, and its fate is recorded ----------------------------------
 
 
 def test_a_verdict_ends_the_episode_at_its_next_step_and_is_recorded_as_applied(tmp_path):
