@@ -18,6 +18,7 @@ from graft_core.model.paligemma_prefix import (  # noqa: E402
     load_backbone,
     paligemma_prefix_config,
 )
+from graft_core.model.paligemma_presets import PRESETS, paligemma_config  # noqa: E402
 from graft_core.model.pi0_weights import (  # noqa: E402
     EXPERT_MARK,
     Pi0WeightsError,
@@ -34,35 +35,10 @@ from tests.tiny_config import tiny_run_config  # noqa: E402
 VISION_HEAD_DIM, TEXT_HEAD_DIM = 16, 16
 
 
-def tiny_paligemma_config(image_token_id: int = 299):
+def tiny_paligemma_config():
     """SigLIP of 32 px images in 8 px patches (16 tokens a view, as the tiny run config's grid) and a
-    two-layer Gemma of width 48 with one key/value head; the image token the vocabulary's last id."""
-    vision = transformers.SiglipVisionConfig(
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=32 // VISION_HEAD_DIM,
-        image_size=32,
-        patch_size=8,
-        projection_dim=48,
-        vision_use_head=False,
-    )
-    text = transformers.GemmaConfig(
-        vocab_size=300,
-        hidden_size=48,
-        intermediate_size=96,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=1,
-        head_dim=TEXT_HEAD_DIM,
-    )
-    return transformers.PaliGemmaConfig(
-        vision_config=vision.to_dict(),
-        text_config=text.to_dict(),
-        image_token_id=image_token_id,
-        image_token_index=image_token_id,  # its name in transformers < 4.48
-        projection_dim=48,
-    )
+    two-layer Gemma of width 48 with one key/value head; the image token the vocabulary's last id (299)."""
+    return paligemma_config(PRESETS["tiny"])
 
 
 def _prefix(cfg, seed=0):
