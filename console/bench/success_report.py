@@ -10,6 +10,7 @@ from pathlib import Path
 
 import sim
 from console.bench.success import PAPER_FINAL10, SuccessBenchConfig, cell_dir
+from graft_core.checkpoint import prior_frozen_success
 from graft_core.runtime.metrics import read_metrics
 
 SHORT = {name: task.short_name for name, task in sim.TASKS.items()}  # the tables' column names
@@ -64,6 +65,13 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
             f"{sum(paper[t] for t in tasks)}/{10 * len(tasks)} ({10 * sum(paper[t] for t in tasks) / len(tasks):.1f}%)"
         )
         lines.append("| " + " | ".join(row) + " |")
+    prior = prior_frozen_success(cfg.prior_dir)
+    if prior and all(t in prior for t in tasks):
+        mean = statistics.fmean(prior[t] for t in tasks)
+        cols = [f"- / {100 * prior[t]:.0f}" for t in tasks]
+        lines.append(
+            "| the prior, before adaptation (rl-cp, frozen) | " + " | ".join(cols) + f" | - / {100 * mean:.0f} | |"
+        )
     return "\n".join(lines)
 
 

@@ -179,6 +179,8 @@ def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path,
     assert finished_cells(cfg) == [cell]
     text = write_report(cfg, finished_cells(cfg))
     assert text.startswith("1 of 2 cells finished")
+    # The shipped prior's own frozen success on the task (liquid transfer: 0/50) stands beside the methods.
+    assert "| the prior, before adaptation (rl-cp, frozen) | - / 0 | - / 0 | |" in text
     assert (tmp_path / "table.md").read_text().strip() == text
     assert json.loads((tmp_path / "cells.json").read_text()) == [cell]
     with Image.open(tmp_path / "curves.png") as png:
