@@ -41,7 +41,8 @@ def test_bench_actor_times_chunks_on_a_paligemma_prefix(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert result["backbone"] == "paligemma tiny"
     assert [r["method"] for r in result["rows"]] == ["rl-fm", "rl-cp", "graft"]
-    assert all(0 < r["prefix_ms"] < r["chunk_ms"] for r in result["rows"])
+    assert all(r[k] > 0 for r in result["rows"] for k in ("prefix_ms", "head_ms", "chunk_ms"))  # timed, not judged
+    assert [r["steps_k"] for r in result["rows"]] == [10, 1, 1]  # flow head K = 10, consistency one step
 
 
 @pytest.mark.parametrize(
