@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-TARGET_HZ, TARGET_P99_MS, TARGET_TAKEOVER_MS, TARGET_FPS = 10.0, 150.0, 150.0, 5.0
+TARGET_HZ, TARGET_P99_MS, TARGET_TAKEOVER_MS, TARGET_FPS = 10.0, 120.0, 150.0, 5.0
 CLIENTS_TARGET_P99_MS, CLIENTS_TARGET_AT = 120.0, 3  # with 3 dashboard + 3 3D view clients
 RUNS_POLL_S = 5.0  # web/dashboard.js refreshes the run list this often
 SLOW_READ_PERIOD_S, SLOW_RCVBUF = 3.0, 4096  # the slow client: one message per period, a tiny socket buffer
