@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
+from console.run.factory import checked_device
 from graft_core.config import ModelConfig
 from graft_core.model.policy import GraftPolicy
 
@@ -38,15 +39,14 @@ class BackboneChoice:
             from graft_core.model.paligemma_presets import preset
 
             preset(self.config)
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(f"--device {self.device}: torch sees no CUDA device on this machine")
+        checked_device(self.device)
 
     def policy(self, cfg: ModelConfig, seed: int = 0) -> tuple[GraftPolicy, ModelConfig]:
         """A policy on this backbone (its trainable pathway seeded by `seed`) on the device, and the model
         config it was built with (the prefix's grid and, for PaliGemma, pi0's action expert widths)."""
         self.check()
-        torch.manual_seed(seed)
         if self.backbone == "embedded":
+            torch.manual_seed(seed)
             return GraftPolicy(cfg).to(self.device), cfg
         from graft_core.model.paligemma_prefix import paligemma_prefix_config
         from graft_core.model.paligemma_presets import PRESETS, random_backbone, sized_model_config
@@ -57,7 +57,7 @@ class BackboneChoice:
             sized = sized_model_config(cfg, PRESETS["pi0"])
             sized = dataclasses.replace(sized, prefix=paligemma_prefix_config(sized.prefix, self.path))
             prefix = None  # GraftPolicy loads it from backbone_path
-        torch.manual_seed(seed)
+        torch.manual_seed(seed)  # the pathway's weights, whatever building the backbone drew
         return GraftPolicy(sized, prefix=prefix).to(self.device), sized
 
 

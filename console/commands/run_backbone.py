@@ -29,12 +29,13 @@ def add_run_backbone_arguments(parser: argparse.ArgumentParser) -> None:
 def checked_run_backbone(args: argparse.Namespace, prior_dir: str | Path, command: str) -> dict[str, str]:
     """RunSpec's {"backbone_path", "device"} from the flags, after checking them against the prior in
     `prior_dir`; a mismatch ends the command with what to do instead."""
-    import torch
-
+    from console.run.factory import checked_device
     from graft_core.checkpoint import CheckpointError, read_config
 
-    if args.device != "cpu" and not (args.device.startswith("cuda") and torch.cuda.is_available()):
-        raise SystemExit(f"{command}: --device {args.device}: torch sees no such device on this machine")
+    try:
+        checked_device(args.device)
+    except ValueError as err:
+        raise SystemExit(f"{command}: --{err}") from None
     try:
         prefix = read_config(prior_dir)["model"]["prefix"]
     except (CheckpointError, KeyError) as err:

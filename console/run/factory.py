@@ -96,12 +96,18 @@ def run_config_for(spec: RunSpec, prior_model: ModelConfig | None = None) -> Run
     return apply_overrides(cfg, spec.overrides)
 
 
-def run_policy(spec: RunSpec) -> GraftPolicy:
+def checked_device(device: str) -> str:
+    """`device` if policies can run there: "cpu", or "cuda[:N]" where torch sees a CUDA device."""
+    if device == "cpu" or (device.startswith("cuda") and torch.cuda.is_available()):
+        return device
+    raise ValueError(f"device {device!r}: torch sees no such device on this machine (cpu, or cuda[:N] with CUDA)")
+
+
+def run_policy(spec: RunSpec, device: str | None = None) -> GraftPolicy:
     """The run's method's policy from its prior (an external backbone from `spec.backbone_path` when given),
-    on the run's device."""
-    if spec.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {spec.device!r}: torch sees no CUDA device on this machine")
-    policy = policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None).to(spec.device)
+    its task's instruction registered, on `device` (default: the run's)."""
+    device = checked_device(device or spec.device)
+    policy = policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None).to(device)
     register_task_instructions(policy.prefix, [sim.TASKS[spec.task].instruction])
     return policy
 

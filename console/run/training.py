@@ -18,11 +18,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-import sim
-from console.run.factory import LEARNER_CHECKPOINT, Run, RunSpec, build_run, check_prior
-from graft_core.checkpoint import policy_from_prior
+from console.run.factory import LEARNER_CHECKPOINT, Run, RunSpec, build_run, check_prior, run_policy
 from graft_core.model.policy import GraftPolicy
-from graft_core.model.prefix import register_task_instructions
 from graft_core.runtime.metrics import read_metrics
 
 BUDGET_FILE = "budget.json"
@@ -55,8 +52,7 @@ def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:
     run_dir = Path(run_dir)
     spec = RunSpec(**json.loads((run_dir / "run.json").read_text()))
     check_prior(run_dir, spec.prior_dir)
-    policy = policy_from_prior(spec.prior_dir, spec.method, spec.backbone_path or None)
-    register_task_instructions(policy.prefix, [sim.TASKS[spec.task].instruction])
+    policy = run_policy(spec, device="cpu")  # evaluated and exported on the CPU, wherever the run learnt
     state = torch.load(run_dir / LEARNER_CHECKPOINT, weights_only=False, map_location="cpu")
     policy.load_trainable_state_dict(state["policy"])
     return policy, spec, int(state["iteration"])
