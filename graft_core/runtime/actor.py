@@ -3,6 +3,12 @@
 It owns its own copy of the policy and loads the learner's newest published weights at each
 episode start, so acting never waits on a learner update. Live observations always run the
 prefix fresh (never through the replay cache).
+
+A paced loop calls `prepare(obs)` after a step, before it waits for the next control period: the chunk
+the next `act(obs)` would sample is computed then, in the wait, so a replan never lengthens the period
+it starts. The chunk is the same one `act` would have sampled (same observation, weights and generator
+state); one that is dropped unused (a person takes over, the episode resets) gives the generator its
+state back, so a loop that prepares acts exactly as one that does not.
 """
 
 from __future__ import annotations
@@ -45,6 +51,9 @@ class ChunkActor:
         self.refused_version = -1
         self.last_chunk: ChunkInfo | None = None
         self.steps = 0
+        # A chunk computed ahead by `prepare`: the observation it was made from, the generator state before it,
+        # the actions to queue and what the console shows of it.
+        self._prepared: tuple[dict, torch.Tensor, np.ndarray, ChunkInfo] | None = None
 
     def load_latest(self, publisher: WeightPublisher) -> bool:
         """Load the newest published weights if there are any newer than ours. A snapshot that does not fit
@@ -53,6 +62,7 @@ class ChunkActor:
         snapshot = publisher.latest(newer_than=max(self.policy_version, self.refused_version))
         if snapshot is None:
             return False
+        self._drop_prepared()  # it was sampled with the weights being replaced
         try:
             self.policy.load_trainable_state_dict(snapshot.state)
         except (ValueError, RuntimeError) as err:
@@ -65,29 +75,54 @@ class ChunkActor:
         return True
 
     def reset(self) -> None:
+        self._drop_prepared()
         self.queue.clear()
         self.steps = 0
 
     def interrupt(self) -> None:
         """Drop the queued actions (a person took over): the policy replans when it acts again."""
+        self._drop_prepared()
         self.queue.clear()
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         if not self.queue:
-            self._replan(obs)
+            prepared, self._prepared = self._prepared, None
+            if prepared is not None and prepared[0] is obs:
+                _, _, chunk, info = prepared
+            else:
+                if prepared is not None:  # made from another observation: sample again from the same state
+                    self.generator.set_state(prepared[1])
+                chunk, info = self._plan(obs)
+            self.queue.extend(chunk[: self.execute_steps])
+            self.last_chunk = info
         self.steps += 1
         return self.queue.popleft()
 
-    def _replan(self, obs: dict) -> None:
+    @torch.no_grad()
+    def prepare(self, obs: dict) -> None:
+        """Sample now the chunk that `act(obs)` will need (nothing when the queue still has actions or a chunk
+        is already prepared). It becomes `last_chunk` when `act` takes it up."""
+        if self.queue or self._prepared is not None:
+            return
+        state = self.generator.get_state()
+        chunk, info = self._plan(obs)
+        self._prepared = (obs, state, chunk, info)
+
+    def _drop_prepared(self) -> None:
+        if self._prepared is not None:
+            self.generator.set_state(self._prepared[1])
+            self._prepared = None
+
+    def _plan(self, obs: dict) -> tuple[np.ndarray, ChunkInfo]:
+        """A chunk (H, A) for `obs`, and what the console shows of it."""
         start = time.perf_counter()
         batch = batch_from_observations([obs], self.policy.cfg.prefix, self.device)
         out, row = self._sample(batch)
         chunk = out.actions[row].cpu().numpy()  # (H, A)
-        self.queue.extend(chunk[: self.execute_steps])
         attention = {v: a[row].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
         kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
-        self.last_chunk = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
+        return chunk, ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
 
     def _sample(self, batch: ObsBatch) -> tuple[PolicyOutput, int]:
         """Chunks for the one observation in `batch`, and the row of them to run (one sample: row 0)."""

@@ -6,6 +6,10 @@ through the console, or the simulated human) may override the policy's action, a
 h = 1; each finished episode is logged to MCAP, cut into windows and added to replay. An episode with
 any intervention never counts as an autonomous success.
 
+After each of the policy's steps the actor prepares the chunk its next step would sample (nothing
+unless a replan is due), before the loop waits for the next control period: so a replan's compute
+fills the wait instead of lengthening the period it starts, and the actions are the same as without.
+
 An environment may define `hold()`: the runtime calls it before it chooses each step's action (the
 console's pause blocks there, so no action is chosen before a pause and executed after it). A step
 info's `judged_by` (who gave a verdict that ended the episode) is kept in the step's log record and
@@ -158,6 +162,8 @@ class AdaptationRuntime:
             recorder.step(action, reward, intervened, obs, step_info)
             if self._reset_request.is_set():
                 truncated = True
+            if not (intervened or terminated or truncated):
+                self.actor.prepare(obs)  # a replan's chunk is computed here, in the wait for the next period
             if schedule is not None:
                 schedule.wait()
         success = bool(info.get("success", False))
