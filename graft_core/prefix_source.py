@@ -10,6 +10,7 @@ Live observations never come through here: the actor always runs the prefix fres
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Sequence
 
 import torch
@@ -54,17 +55,22 @@ class FreshPrefix(PrefixSource):
 class CachedPrefix(PrefixSource):
     def __init__(self, fresh: FreshPrefix, cache: PrefixKVCache) -> None:
         self.fresh, self.cache = fresh, cache
+        self.miss_seconds = 0.0  # spent running the prefix for frames the cache did not hold
 
     def get(self, keys: Sequence[FrameKey]) -> PrefixOutput:
         keys = list(keys)
 
         def compute(positions: list[int]) -> dict[str, torch.Tensor]:
-            return self.fresh.get([keys[i] for i in positions]).to_tensors()
+            start = time.perf_counter()
+            out = self.fresh.get([keys[i] for i in positions]).to_tensors()
+            self.miss_seconds += time.perf_counter() - start
+            return out
 
         return PrefixOutput.from_tensors(self.cache.get_or_compute(keys, compute, out_dtype=torch.float32))
 
     def stats(self) -> dict[str, float]:
-        return {f"cache/{k}": float(v) for k, v in self.cache.stats().items() if isinstance(v, (int, float))}
+        figures = {f"cache/{k}": float(v) for k, v in self.cache.stats().items() if isinstance(v, (int, float))}
+        return {**figures, "cache/miss_seconds": self.miss_seconds}
 
 
 class ResidentPrefix(PrefixSource):

@@ -104,6 +104,26 @@ class _CameraClient(threading.Thread):
 LATE_MS = 110.0  # a step period this long is a late step (the period is 100 ms)
 
 
+def replan_figures(plans: list[tuple[float, bool]]) -> dict[str, float]:
+    """The chunks the actor took up in the window: how many, how many were prepared in the loop's wait for
+    the next period (`ChunkActor.prepare`) rather than sampled inside a step, and their compute time."""
+    seconds = [latency * 1e3 for latency, _ in plans]
+    return {
+        "replans": len(plans),
+        "prepared_in_wait": sum(ahead for _, ahead in plans),
+        **({f"compute_{k}": v for k, v in _percentiles(seconds).items()} if seconds else {}),
+    }
+
+
+def time_shares(before: dict, after: dict) -> dict[str, float]:
+    """How the learner process spent the window (`learner_time/*` of its stats at both ends), as shares."""
+    spent = {
+        key.split("/", 1)[1]: after[key] - before.get(key, 0.0) for key in after if key.startswith("learner_time/")
+    }
+    total = sum(spent.values())
+    return {k: v / total for k, v in spent.items()} if total > 0 else {}
+
+
 def late_steps(periods_ms: list[float], positions: list[int], execute_steps: int) -> dict[str, float]:
     """Where the late periods fall: how many, how many end at one of an episode's first three steps (the
     boundary's work: the last episode shipped, new weights loaded), and how many at a step where the actor
@@ -199,16 +219,21 @@ def measure(args: argparse.Namespace) -> dict:
         live = manager.live
         live.step_periods.clear()
         live.step_positions.clear()
-        iteration0, t0 = learner.stats()["iteration"], time.monotonic()
+        actor = manager.run.runtime.actor
+        actor.recent_plans.clear()
+        stats0 = learner.stats()
+        iteration0, t0 = stats0["iteration"], time.monotonic()
         frames0 = len(cameras.times)
         time.sleep(args.seconds)
         elapsed = time.monotonic() - t0
         periods_ms, positions = [p * 1e3 for p in list(live.step_periods)], list(live.step_positions)
         n = min(len(periods_ms), len(positions))  # the loop may have stepped between the two reads
         periods_ms, positions = periods_ms[:n], positions[:n]
+        plans = list(actor.recent_plans)
         execute_steps = manager.run.runtime.actor.execute_steps
         frames = cameras.times[frames0:]
-        iterations = learner.stats()["iteration"] - iteration0
+        stats1 = learner.stats()
+        iterations = stats1["iteration"] - iteration0
 
         latencies = []
         for _ in range(args.takeovers):
@@ -244,6 +269,10 @@ def measure(args: argparse.Namespace) -> dict:
         "seconds": elapsed,
         "control": {"rate_hz": len(periods_ms) / (sum(periods_ms) / 1e3), **_percentiles(periods_ms)},
         "late_steps": late_steps(periods_ms, positions, execute_steps),
+        "replans": replan_figures(plans),
+        "learner_time_shares": time_shares(stats0, stats1),
+        "cache_misses": stats1.get("cache/misses", 0.0) - stats0.get("cache/misses", 0.0),
+        "cache_miss_seconds": stats1.get("cache/miss_seconds", 0.0) - stats0.get("cache/miss_seconds", 0.0),
         "learner_steps_per_s": iterations / elapsed,
         "standalone_steps_per_s": alone,
         "ratio_to_standalone": iterations / elapsed / alone,
@@ -276,6 +305,18 @@ def run(args: argparse.Namespace) -> int:
         (f"late steps (period > {late['late_ms']:g} ms)", late["late"], f"of {late['steps']}"),
         ("... of them at an episode's first 3 steps", late["late_at_episode_start"], ""),
         ("... of them at a replanning step", late["late_at_replan"], ""),
+    ]
+    rows += [(f"learner's time: {k}", v, "") for k, v in figures["learner_time_shares"].items()]
+    rows += [
+        ("... prefix passes for frames new to its cache", figures["cache_misses"], ""),
+        ("... seconds spent on them", figures["cache_miss_seconds"], f"of {figures['seconds']:.0f}"),
+    ]
+    replans = figures["replans"]
+    rows += [
+        ("replans (chunks taken up)", replans["replans"], ""),
+        ("... of them prepared in the wait for the period", replans["prepared_in_wait"], ""),
+        ("replan compute p50 (ms)", replans.get("compute_p50_ms", float("nan")), ""),
+        ("replan compute p99 (ms)", replans.get("compute_p99_ms", float("nan")), ""),
     ]
     print(
         f"graft bench console: {figures['task']}, {figures['method']}, {figures['prior_note']}, "

@@ -54,6 +54,8 @@ class ChunkActor:
         # A chunk computed ahead by `prepare`: the observation it was made from, the generator state before it,
         # the actions to queue and what the console shows of it.
         self._prepared: tuple[dict, torch.Tensor, np.ndarray, ChunkInfo] | None = None
+        # (seconds, prepared ahead) of the recent chunks taken up: what `graft bench console` reports.
+        self.recent_plans: collections.deque[tuple[float, bool]] = collections.deque(maxlen=600)
 
     def load_latest(self, publisher: WeightPublisher) -> bool:
         """Load the newest published weights if there are any newer than ours. A snapshot that does not fit
@@ -88,7 +90,8 @@ class ChunkActor:
     def act(self, obs: dict) -> np.ndarray:
         if not self.queue:
             prepared, self._prepared = self._prepared, None
-            if prepared is not None and prepared[0] is obs:
+            ahead = prepared is not None and prepared[0] is obs
+            if ahead:
                 _, _, chunk, info = prepared
             else:
                 if prepared is not None:  # made from another observation: sample again from the same state
@@ -96,6 +99,7 @@ class ChunkActor:
                 chunk, info = self._plan(obs)
             self.queue.extend(chunk[: self.execute_steps])
             self.last_chunk = info
+            self.recent_plans.append((info.latency_s, ahead))
         self.steps += 1
         return self.queue.popleft()
 

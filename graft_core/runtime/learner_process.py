@@ -352,9 +352,13 @@ def learner_main(
 
 def _serve(learner, episodes, commands, events, iteration, ready, checkpoint_path, parent_pid, paused) -> None:
     running, window, last_report, latest = not paused, collections.deque(maxlen=20), 0.0, None
+    # Seconds of this process's life by what it did: the part a learner bench alone times is "update".
+    spent = dict.fromkeys(("update", "ingest", "checkpoint", "waiting", "other"), 0.0)
+    clock = time.perf_counter()
     while os.getppid() == parent_pid:
         idle = not (running and learner.ready())
         for command in _commands(commands, 0.05 if idle else 0.0):
+            clock = _count(spent, "waiting" if idle else "other", clock)
             kind = command[0]
             if kind == "episode":
                 index, packed = command[1], command[2]
@@ -372,29 +376,45 @@ def _serve(learner, episodes, commands, events, iteration, ready, checkpoint_pat
             elif kind == "stop":
                 if command[1]:
                     write_checkpoint(checkpoint_path, learner.state_dict(), episodes)
-                events.put(("stats", _figures(learner, episodes, window, latest)))
+                events.put(("stats", _figures(learner, episodes, window, latest, spent)))
                 events.put(("stopped", learner.iteration))
                 events.close()
                 events.join_thread()
                 return
+            clock = _count(spent, _COMMAND_KINDS.get(kind, "other"), clock)
+        clock = _count(spent, "waiting" if idle else "other", clock)
         ready.value = int(learner.ready())
         if running and ready.value:
             latest = learner.step()
             iteration.value = learner.iteration
             window.append(latest.seconds)
+            clock = _count(spent, "update", clock)
         now = time.monotonic()
         if now - last_report >= STATS_PERIOD_S:
             last_report = now
-            events.put(("stats", _figures(learner, episodes, window, latest)))
+            events.put(("stats", _figures(learner, episodes, window, latest, spent)))
+        clock = _count(spent, "other", clock)
 
 
-def _figures(learner: Learner, episodes: int, window, latest) -> dict:
-    """The learner's figures as the actor's side shows them: counters, speed, losses, replay sizes."""
+_COMMAND_KINDS = {"episode": "ingest", "proposals": "ingest", "checkpoint": "checkpoint"}
+
+
+def _count(spent: dict[str, float], what: str, since: float) -> float:
+    """Add the time since `since` to `spent[what]`; returns now, the start of the next stretch."""
+    now = time.perf_counter()
+    spent[what] += now - since
+    return now
+
+
+def _figures(learner: Learner, episodes: int, window, latest, spent: dict[str, float] | None = None) -> dict:
+    """The learner's figures as the actor's side shows them: counters, speed, losses, replay sizes, and the
+    process's seconds so far by what it did (`learner_time/update`, `/ingest`, `/checkpoint`, ...)."""
     figures = {"iteration": float(learner.iteration), "episodes": float(episodes)}
     if window:
         figures["steps_per_s"] = len(window) / sum(window)
     replay = {f"replay/{k}": float(v) for k, v in learner.buffers.sizes().items()}
-    return {**figures, **(latest.metrics if latest else {}), **replay}
+    times = {f"learner_time/{k}": v for k, v in (spent or {}).items()}
+    return {**figures, **(latest.metrics if latest else {}), **replay, **times}
 
 
 def _commands(commands, timeout: float):

@@ -246,6 +246,15 @@ def test_each_step_period_is_recorded_with_its_steps_place_in_the_episode():
     }
 
 
+def test_the_bench_counts_the_replans_prepared_in_the_wait():
+    from console.commands.bench_console import replan_figures
+
+    figures = replan_figures([(0.030, False), (0.020, True), (0.040, True)])
+    assert figures["replans"] == 3 and figures["prepared_in_wait"] == 2
+    assert figures["compute_p50_ms"] == pytest.approx(30.0) and figures["compute_max_ms"] == pytest.approx(40.0)
+    assert replan_figures([]) == {"replans": 0, "prepared_in_wait": 0}
+
+
 # ----- 8b: a verdict judges the running episode, and its fate is recorded ----------------------------------
 
 
