@@ -63,6 +63,14 @@ function statusSocket() {
 
 function fmt(x, d) { return typeof x === "number" ? x.toFixed(d === undefined ? 2 : d) : (x === null || x === undefined ? "–" : String(x)); }
 
+// Each view's share of the policy's attention inside the task's proposal regions over the last chunks,
+// beside what attention spread evenly would give.
+function groundingText(g) {
+  const views = Object.entries(g || {}).filter(([, v]) => v && typeof v === "object");
+  if (!views.length) return "–";
+  return views.map(([view, v]) => view + " " + fmt(100 * v.share, 0) + " % (even " + fmt(100 * v.chance, 0) + " %)").join(" · ");
+}
+
 function renderStatus(s) {
   status = s;
   const r = s.rolling || {}, l = s.learner || {}, c = s.control || {};
@@ -78,6 +86,7 @@ function renderStatus(s) {
     ["critics' ranking", "corr " + fmt(l["critic/rank_corr"]) + " · AUC " + fmt(l["critic/rank_auc"]) +
       (l["actor/q_gate_open"] === undefined ? "" : (l["actor/q_gate_open"] ? " · Q term on" : " · Q term held off"))],
     ["critics' value", fmt(l["critic/q_mean"])],
+    ["attention on the task's objects", groundingText(s.grounding)],
     ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
   ];
   $("status").replaceChildren(...rows.flatMap(([k, v]) => {

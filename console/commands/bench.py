@@ -26,6 +26,7 @@ BENCHMARKS = (
     ),
     ("scale", "console.commands.bench_scale", "Ray: env steps/s and learner updates/s against the env workers"),
     ("console", "console.commands.bench_console", "console: control rate with learning, take-over latency, stream fps"),
+    ("grounding", "console.commands.bench_grounding", "console run: how fast attention gathers on the task's objects"),
 )
 
 

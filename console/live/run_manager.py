@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 import sim
+from console.live.grounding_meter import GroundingMeter
 from console.live.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.live.teleop import Teleop
 from console.run.factory import Run, RunSpec, build_run
@@ -86,6 +87,7 @@ class RunManager:
         self.run: Run | None = None
         self.live: LiveEnv | None = None
         self.teleop: Teleop | None = None
+        self.grounding: GroundingMeter | None = None  # the live run's anchors on the task's regions
         self.name: str | None = None
         self.request: StartRequest | None = None
         self.started_at: float | None = None
@@ -103,7 +105,7 @@ class RunManager:
             if self.state in ("starting", "running", "paused", "stopping"):
                 raise RunError(f"run {self.name!r} is {self.state}; stop it before starting another")
             self.name, self.request, self.state, self.error = name, request, "starting", None
-            self.run = self.live = self.teleop = None
+            self.run = self.live = self.teleop = self.grounding = None
             self._stop_requested.clear()
             self._thread = threading.Thread(target=self._main, name="graft-episodes", daemon=True)
             self._thread.start()
@@ -226,8 +228,10 @@ class RunManager:
         budget_steps = int(request.budget_minutes * 60 * (cfg.realtime_hz or 10.0))
         run = build_run(spec, run_dir, budget_steps, wrap_env=live_env, person=teleop)
         live = made["live"]
+        grounding = GroundingMeter(live, list(run.config.model.prefix.views))
+        run.runtime.actor.chunk_listeners.append(grounding.observe)
         with self._lock:
-            self.live, self.teleop = live, teleop
+            self.live, self.teleop, self.grounding = live, teleop, grounding
         return run
 
     # ----- intervention ----------------------------------------------------------------------------------
@@ -357,6 +361,8 @@ class RunManager:
                 views=list(run.config.model.prefix.views),
                 patch_grid=run.config.model.prefix.image_size // run.config.model.prefix.patch_size,
             )
+        if self.grounding is not None:
+            status["grounding"] = self.grounding.figures()
         if live is not None:
             frame = live.frame
             status["episode_step"] = None if frame is None else frame.episode_step

@@ -22,6 +22,7 @@ class StatusPanel:
             + (f" · success {rolling.get('rolling_success', 0):.0%}" if rolling else "")
             + learner_line(status.get("learner"))
             + critics_line(status.get("learner"))
+            + grounding_line(status.get("grounding"))
             + (f"\n\n*{status['error']}*" if status.get("error") else "")
         )
         if self.text.content != text:
@@ -52,6 +53,16 @@ def critics_line(learner: dict | None) -> str:
     if "actor/q_gate_open" in learner:
         line += " · **Q term on**" if learner["actor/q_gate_open"] else " · Q term held off until they rank"
     return line
+
+
+def grounding_line(grounding: dict | None) -> str:
+    """Where the policy looks: the share of each view's attention on the task's objects (its proposal
+    regions) over the last chunks, beside what attention spread evenly would give."""
+    views = {k: v for k, v in (grounding or {}).items() if isinstance(v, dict)}
+    if not views:
+        return ""
+    parts = [f"{view} {f['share']:.0%} (even {f['chance']:.0%})" for view, f in views.items()]
+    return f"\n\nAttention on the task's objects, last {grounding['chunks']} chunks: " + " · ".join(parts)
 
 
 def populate_status_panel(server: viser.ViserServer, dashboard_url: str) -> StatusPanel:

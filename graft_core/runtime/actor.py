@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,9 @@ class ChunkActor:
         self._prepared: tuple[dict, torch.Tensor, np.ndarray, ChunkInfo] | None = None
         # (seconds, prepared ahead) of the recent chunks taken up: what `graft bench console` reports.
         self.recent_plans: collections.deque[tuple[float, bool]] = collections.deque(maxlen=600)
+        # Called with every chunk sampled, in the caller's thread while the environment is still in the state
+        # of the chunk's observation (the console measures the anchors' attention on the task's regions).
+        self.chunk_listeners: list[Callable[[ChunkInfo], None]] = []
 
     def load_latest(self, publisher: WeightPublisher) -> bool:
         """Load the newest published weights if there are any newer than ours. A snapshot that does not fit
@@ -126,7 +130,10 @@ class ChunkActor:
         chunk = out.actions[row].cpu().numpy()  # (H, A)
         attention = {v: a[row].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
         kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
-        return chunk, ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
+        info = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
+        for listener in self.chunk_listeners:
+            listener(info)
+        return chunk, info
 
     def _sample(self, batch: ObsBatch) -> tuple[PolicyOutput, int]:
         """Chunks for the one observation in `batch`, and the row of them to run (one sample: row 0)."""

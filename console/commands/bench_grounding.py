@@ -1,0 +1,80 @@
+"""`graft bench grounding`: how fast the policy's attention gathers on the task's objects in a console run.
+
+Starts the run `make console` starts (the console's run manager with its defaults: the shipped prior,
+`centrifuge_tube_load`, `graft`, the `stable` recipe, the loop at 10 Hz in real time, the learner in its
+own process, no simulated human), and every `--every` seconds reads what the console's status shows: the
+share of each view's attention inside the task's proposal regions over the chunks sampled since the last
+reading (`console.live.grounding_meter`), beside the share of the view those regions cover.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from console.commands.bench import write_figures
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", default="centrifuge_tube_load", help="sim task (the console's default)")
+    parser.add_argument("--method", default="graft", help="method preset")
+    parser.add_argument("--minutes", type=float, default=10.0, help="how long the run goes on (real time)")
+    parser.add_argument("--every", type=float, default=60.0, help="seconds between readings")
+    parser.add_argument("--out", type=Path, default=None, help="also write the readings to this JSON file")
+
+
+def _reading(manager, since: int, started: float) -> tuple[dict, int]:
+    """The chunks measured since chunk `since`: each view's mean share and chance; and the new count."""
+    chunks = list(manager.grounding.chunks)
+    # The meter keeps a bounded history; readings count from what it still holds.
+    new = chunks[min(since, len(chunks)) :]
+    learner = manager.run.runtime.learner.stats()
+    row = {
+        "minutes": (time.monotonic() - started) / 60,
+        "learner_updates": int(learner.get("iteration", 0)),
+        "policy_version": manager.run.runtime.actor.policy_version,
+        "episodes": manager.run.runtime.episode_index,
+        "chunks": len(new),
+    }
+    for view in manager.run.config.model.prefix.views:
+        shares = [c.share[view] for c in new if view in c.share]
+        if shares:
+            chance = [c.chance[view] for c in new if view in c.chance]
+            row[view] = {"share": float(np.mean(shares)), "chance": float(np.mean(chance))}
+    return row, len(chunks)
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.live.run_manager import ManagerConfig, RunManager, StartRequest
+
+    if args.minutes <= 0 or args.every <= 0:
+        raise SystemExit("graft bench grounding: --minutes and --every must be above 0")
+    scratch = Path(tempfile.mkdtemp(prefix="graft-bench-grounding-"))
+    manager = RunManager(ManagerConfig(runs_dir=scratch / "runs"))
+    manager.start(StartRequest(task=args.task, method=args.method, budget_minutes=args.minutes + 5))
+    while manager.state == "starting":
+        time.sleep(0.2)
+    if manager.state != "running":
+        raise SystemExit(f"graft bench grounding: the run did not start: {manager.error}")
+    rows, seen, started = [], 0, time.monotonic()
+    try:
+        while time.monotonic() - started < args.minutes * 60:
+            time.sleep(min(args.every, args.minutes * 60 - (time.monotonic() - started)))
+            row, seen = _reading(manager, seen, started)
+            rows.append(row)
+            views = " · ".join(
+                f"{v} {row[v]['share']:.1%} (even {row[v]['chance']:.1%})" for v in ("side", "wrist") if v in row
+            )
+            print(
+                f"{row['minutes']:5.1f} min  updates {row['learner_updates']:5d}  version {row['policy_version']:4d}"
+                f"  chunks {row['chunks']:3d}  {views}",
+                flush=True,
+            )
+    finally:
+        manager.stop(wait=60)
+    write_figures(args.out, {"task": args.task, "method": args.method, "minutes": args.minutes, "readings": rows})
+    return 0
