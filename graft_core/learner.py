@@ -36,7 +36,8 @@ from graft_core.prefix_source import CachedPrefix, FreshPrefix, PrefixSource
 from graft_core.publisher import WeightPublisher
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.replay.sampler import make_batch, sample_balanced, sample_proposal_demo
-from graft_core.types import PrefixOutput, WindowBatch
+from graft_core.replay.windows import frame_key
+from graft_core.types import EpisodeRecord, PrefixOutput, WindowBatch
 
 CRITIC_INIT_SEED_OFFSET = 1  # the critics' initial weights and the head noise draw different streams
 CRITIC_JITTER_SEED_OFFSET = 2
@@ -459,6 +460,16 @@ class Learner:
 
     def publish(self) -> None:
         self.publisher.publish(self.policy.trainable_state_dict(), version=self.version)
+
+    def add_online_episode(self, record: EpisodeRecord) -> int:
+        """A finished online episode into replay; the prefix outputs the actor shipped with it (if any) go into
+        the prefix cache, so no update runs the prefix for its frames. Returns its number of windows."""
+        shipped, record.prefix = record.prefix, None  # the record may hold shared-memory handles: let them go
+        windows = self.buffers.add_online_episode(record)
+        if shipped is not None and isinstance(self.prefix_source, CachedPrefix):
+            keys = [frame_key(record.episode_id, t) for t in range(len(record.observations))]
+            self.prefix_source.prefill(keys, shipped)
+        return windows
 
     def state_dict(self) -> dict:
         """Everything needed to continue learning exactly: weights, targets, optimisers, counters, RNGs.

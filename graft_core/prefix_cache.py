@@ -58,6 +58,7 @@ class PrefixKVCache:
         self.hits = 0
         self.misses = 0
         self.evictions = 0
+        self.supplied = 0  # frames stored by `put`, computed outside the cache
 
     @classmethod
     def from_config(cls, config: CacheConfig) -> PrefixKVCache:
@@ -85,6 +86,7 @@ class PrefixKVCache:
                 "hits": self.hits,
                 "misses": self.misses,
                 "evictions": self.evictions,
+                "supplied": self.supplied,
                 "hit_rate": self.hit_rate,
                 "entries": len(self._slots),
                 "capacity": self._capacity,
@@ -146,6 +148,24 @@ class PrefixKVCache:
             out = self._assemble(len(keys), hit_pos, hit_slot, row_pos, row_of_pos, computed)
             self._insert(list(miss_row), computed)
             return {name: _cast(x, out_dtype) for name, x in out.items()}
+
+    def put(self, keys: Sequence[FrameKey], tensors: dict[str, Tensor]) -> int:
+        """Store frames whose prefix outputs were computed elsewhere (the actor's live pass), batch first in
+        the order of `keys`; keys already held are left as they are. Returns how many were stored (counted in
+        `supplied`, neither a hit nor a miss)."""
+        with self._lock:
+            rows, new_keys = [], []
+            for row, key in enumerate(keys):
+                if key not in self._slots and key not in new_keys:
+                    rows.append(row)
+                    new_keys.append(key)
+            if not rows:
+                return 0
+            index = torch.tensor(rows, dtype=torch.long)
+            picked = {name: x.index_select(0, index.to(x.device)) for name, x in tensors.items()}
+            self._insert(new_keys, self._store_form(picked, len(rows)))
+            self.supplied += len(rows)
+            return len(rows)
 
     # Internals (called with the lock held).
 

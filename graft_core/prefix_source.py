@@ -68,6 +68,11 @@ class CachedPrefix(PrefixSource):
 
         return PrefixOutput.from_tensors(self.cache.get_or_compute(keys, compute, out_dtype=torch.float32))
 
+    def prefill(self, keys: Sequence[FrameKey], tensors: dict[str, torch.Tensor]) -> int:
+        """Frames whose prefix the actor already ran (`PrefixOutput.to_tensors()` form, batch first): stored as
+        they are, so no update runs the prefix for them. Returns how many were new to the cache."""
+        return self.cache.put(list(keys), tensors)
+
     def stats(self) -> dict[str, float]:
         figures = {f"cache/{k}": float(v) for k, v in self.cache.stats().items() if isinstance(v, (int, float))}
         return {**figures, "cache/miss_seconds": self.miss_seconds}

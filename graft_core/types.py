@@ -106,6 +106,9 @@ class EpisodeRecord:
     # (T, A) the scripted expert's noiseless action at each s_t, where the executed actions carry
     # injected noise (DART demonstrations); behaviour cloning clones these, replay keeps `actions`.
     expert_actions: np.ndarray | None = None
+    # The actor's prefix pass of each observation, shipped so the learner need not run it again:
+    # `PrefixOutput.to_tensors()` names -> (T + 1, ...) tensors (floating ones bfloat16). None: not shipped.
+    prefix: dict[str, Tensor] | None = None
 
     @property
     def length(self) -> int:

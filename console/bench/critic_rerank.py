@@ -9,7 +9,7 @@ from __future__ import annotations
 from graft_core.learner import Learner
 from graft_core.model.policy import PolicyOutput
 from graft_core.runtime.actor import ChunkActor
-from graft_core.types import ObsBatch
+from graft_core.types import ObsBatch, PrefixOutput
 
 
 class RerankingActor(ChunkActor):
@@ -19,10 +19,10 @@ class RerankingActor(ChunkActor):
         super().__init__(learner.policy, execute_steps, seed=seed)
         self.learner, self.candidates = learner, candidates
 
-    def _sample(self, batch: ObsBatch) -> tuple[PolicyOutput, int]:
+    def _sample(self, batch: ObsBatch, prefix: PrefixOutput) -> tuple[PolicyOutput, int]:
         """`candidates` chunks from one prefix pass; the row the critics value most."""
         n = self.candidates
-        tiled = self.policy.encode(batch).repeat_interleave(n)
+        tiled = prefix.repeat_interleave(n)
         state = batch.state.repeat_interleave(n, dim=0)  # (N, 8)
         out = self.policy.act(tiled, state, generator=self.generator, return_attention=True)  # actions (N, H, A)
         best = int(self.learner.q_value(tiled, state, out.actions).argmax()) if n > 1 else 0

@@ -274,7 +274,15 @@ def build_run(
         actor,
         learner,
         run_dir,
-        RuntimeConfig(spec.updates_per_env_step, spec.learner_threads, 1, spec.realtime_hz, spec.catch_up_s),
+        RuntimeConfig(
+            spec.updates_per_env_step,
+            spec.learner_threads,
+            1,
+            spec.realtime_hz,
+            spec.catch_up_s,
+            # The actor ships each frame's prefix pass to a learner with a cache (a Ray learner runs its own).
+            ship_prefix_dtype=cfg.cache.storage_dtype if cfg.cache.enabled and spec.learner != "ray" else None,
+        ),
         intervener,
         meta={"task": spec.task, "method": spec.method, "seed": spec.seed},
         first_episode=len(episodes),

@@ -21,11 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from graft_core.model.obs import batch_from_observations
 from graft_core.model.policy import GraftPolicy, PolicyOutput
 from graft_core.publisher import WeightPublisher
-from graft_core.types import ObsBatch
+from graft_core.types import ObsBatch, PrefixOutput
 
 
 @dataclass
@@ -60,6 +61,7 @@ class ChunkActor:
         # Called with every chunk sampled, in the caller's thread while the environment is still in the state
         # of the chunk's observation (the console measures the anchors' attention on the task's regions).
         self.chunk_listeners: list[Callable[[ChunkInfo], None]] = []
+        self._encoded: tuple[dict, ObsBatch, PrefixOutput] | None = None  # the last observation's prefix pass
 
     def load_latest(self, publisher: WeightPublisher) -> bool:
         """Load the newest published weights if there are any newer than ours. A snapshot that does not fit
@@ -122,11 +124,24 @@ class ChunkActor:
             self.generator.set_state(self._prepared[1])
             self._prepared = None
 
+    @torch.no_grad()
+    def encode(self, obs: dict, dtype: torch.dtype = torch.bfloat16) -> dict[str, Tensor]:
+        """The prefix pass of `obs` in replay's form (`PrefixOutput.to_tensors()`, batch of 1, floating fields
+        in `dtype`, on the CPU), for the learner's cache; a chunk sampled from the same observation reuses it."""
+        _, prefix = self._encoded_prefix(obs)
+        return {n: (t.to(dtype) if t.is_floating_point() else t).cpu() for n, t in prefix.to_tensors().items()}
+
+    def _encoded_prefix(self, obs: dict) -> tuple[ObsBatch, PrefixOutput]:
+        if self._encoded is None or self._encoded[0] is not obs:
+            batch = batch_from_observations([obs], self.policy.cfg.prefix, self.device)
+            self._encoded = (obs, batch, self.policy.encode(batch))
+        return self._encoded[1], self._encoded[2]
+
     def _plan(self, obs: dict) -> tuple[np.ndarray, ChunkInfo]:
         """A chunk (H, A) for `obs`, and what the console shows of it."""
         start = time.perf_counter()
-        batch = batch_from_observations([obs], self.policy.cfg.prefix, self.device)
-        out, row = self._sample(batch)
+        batch, prefix = self._encoded_prefix(obs)
+        out, row = self._sample(batch, prefix)
         chunk = out.actions[row].cpu().numpy()  # (H, A)
         attention = {v: a[row].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
         kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
@@ -135,6 +150,7 @@ class ChunkActor:
             listener(info)
         return chunk, info
 
-    def _sample(self, batch: ObsBatch) -> tuple[PolicyOutput, int]:
-        """Chunks for the one observation in `batch`, and the row of them to run (one sample: row 0)."""
-        return self.policy.infer(batch, generator=self.generator), 0
+    def _sample(self, batch: ObsBatch, prefix: PrefixOutput) -> tuple[PolicyOutput, int]:
+        """Chunks for the one observation in `batch` (its prefix pass: `prefix`), and the row of them to run
+        (one sample: row 0)."""
+        return self.policy.act(prefix, batch.state, generator=self.generator, return_attention=True), 0

@@ -363,7 +363,7 @@ def _serve(learner, episodes, commands, events, iteration, ready, checkpoint_pat
             if kind == "episode":
                 index, packed = command[1], command[2]
                 if index >= episodes:  # below: already rebuilt from its log
-                    learner.buffers.add_online_episode(_own_copy(unpack_episode(packed)))
+                    learner.add_online_episode(_own_copy(unpack_episode(packed)))
                     episodes = index + 1
             elif kind == "proposals":
                 for key, (masks, valid) in command[1].items():

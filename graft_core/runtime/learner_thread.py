@@ -102,7 +102,7 @@ class LearnerThread(threading.Thread):
         return self.learner.ready()
 
     def add_episode(self, index: int, record: EpisodeRecord) -> None:
-        self.learner.buffers.add_online_episode(record)
+        self.learner.add_online_episode(record)
         self.episodes = index + 1
 
     def set_proposals(self, updates: dict[FrameKey, ProposalMasks]) -> None:

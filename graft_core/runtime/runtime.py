@@ -45,6 +45,9 @@ class RuntimeConfig:
     actor_threads: int = 1  # torch threads of the actor (the caller's thread)
     realtime_hz: float | None = None  # hold the control loop to this rate (None: as fast as it steps)
     catch_up_s: float = 0.0  # lost time the loop may make up by stepping back to back (schedule.RateSchedule)
+    # The learner's prefix-cache storage dtype ("bfloat16", "float32") when the actor ships each frame's prefix
+    # pass with its episode, so no frame's prefix runs twice; None: the learner runs it for every frame itself.
+    ship_prefix_dtype: str | None = None
 
 
 class AdaptationRuntime:
@@ -128,6 +131,8 @@ class AdaptationRuntime:
             self.intervener.reset()
         self._reset_request.clear()
         obs, info = self.env.reset(seed=seed)
+        prefixes: list[dict[str, torch.Tensor]] | None = [] if self.cfg.ship_prefix_dtype else None
+        self._encode(obs, prefixes)
         episode_id = f"ep{self.episode_index:06d}"
         recorder = EpisodeRecorder(
             episode_id, obs, episode_log_path(self.log_dir, self.episode_index), {**self.meta, "seed": seed}
@@ -160,6 +165,7 @@ class AdaptationRuntime:
             if info.get("judged_by") is not None:
                 step_info["judged_by"] = judged_by = str(info["judged_by"])
             recorder.step(action, reward, intervened, obs, step_info)
+            self._encode(obs, prefixes)  # in the wait for the next period, as the replan below
             if self._reset_request.is_set():
                 truncated = True
             if not (intervened or terminated or truncated):
@@ -172,6 +178,8 @@ class AdaptationRuntime:
         if judged_by is not None:
             episode_info["judged_by"] = judged_by
         record = recorder.finish(terminated, truncated, success, failure, episode_info)
+        if prefixes:
+            record.prefix = {name: torch.cat([p[name] for p in prefixes]) for name in prefixes[0]}  # (T + 1, ...)
         self.learner.add_episode(self.episode_index, record)
         self.learner.checkpoint()  # written by the learner at its next iteration boundary: the loop never waits
         outcome = EpisodeOutcome(
@@ -190,6 +198,11 @@ class AdaptationRuntime:
         )
         self.episode_index += 1
         return self.metrics.add_episode(outcome, self.learner.stats())
+
+    def _encode(self, obs: dict, prefixes: list[dict[str, torch.Tensor]] | None) -> None:
+        """The observation's prefix pass for the learner's cache, when the run ships them."""
+        if prefixes is not None:
+            prefixes.append(self.actor.encode(obs, getattr(torch, str(self.cfg.ship_prefix_dtype))))
 
     def _hold(self) -> None:
         hold = getattr(self.env, "hold", None)

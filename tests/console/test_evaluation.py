@@ -22,9 +22,9 @@ def test_evaluate_replans_every_execute_steps(monkeypatch):
             self.replans = 0
             made.append(self)
 
-        def _replan(self, obs):
+        def _plan(self, obs):
             self.replans += 1
-            super()._replan(obs)
+            return super()._plan(obs)
 
     monkeypatch.setattr(evaluation, "ChunkActor", RecordingActor)
     torch.manual_seed(0)
@@ -62,18 +62,19 @@ def test_grounding_is_chance_for_uniform_attention_and_the_coverage_of_a_focused
             super().__init__(policy, execute_steps, seed=0)
             self.inside = inside
 
-        def _replan(self, obs):
-            super()._replan(obs)
+        def _plan(self, obs):
+            chunk, info = super()._plan(obs)
             masks, valid = seen["env"].proposal_masks(noisy=False)  # (V, K, P), (V, K)
-            for vi, (view, rows) in enumerate(self.last_chunk.attention.items()):
+            for vi, (view, rows) in enumerate(info.attention.items()):
                 if not self.inside:
-                    self.last_chunk.attention[view] = np.ones_like(rows)
+                    info.attention[view] = np.ones_like(rows)
                 elif valid[vi].any():
                     focused = np.zeros_like(rows)  # (N, P)
                     union = masks[vi][valid[vi]].max(0)  # (P,) coverage in [0, 1]
                     focused[:, int(np.argmax(union))] = 1.0
                     best.setdefault(view, []).append(float(union.max()))
-                    self.last_chunk.attention[view] = focused
+                    info.attention[view] = focused
+            return chunk, info
 
     torch.manual_seed(0)
     policy = GraftPolicy(tiny_run_config("graft").model).eval()
