@@ -23,6 +23,7 @@ from pathlib import Path
 
 import sim
 from console.bench.cpu_clock import SittingClock
+from console.bench.standalone import standalone_updates_per_s
 from console.run.evaluation import evaluate
 from console.run.factory import RunSpec, run_config_for
 from console.run.training import Budget, open_run, train, trained_policy
@@ -58,6 +59,9 @@ class SuccessBenchConfig:
     eval_episodes: int = 50
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
+    # After training, the cell's update timed alone this many times (its cache filled first), for the ratio of
+    # the learner's speed beside the loop to its own; 0: not timed.
+    standalone_steps: int = 10
     recipe: str = "paper"  # every cell of a folder under one recipe: its settings record it, and others are refused
     # Run-config changes on top of the recipe, as `graft train --set` takes them ({"learner": {"lambda_q": 0.0}}):
     # one piece of a recipe study. Recorded in every cell's settings, like the recipe's own values.
@@ -79,6 +83,7 @@ def quick_config(out_dir: Path) -> SuccessBenchConfig:
         time_compression=8.0,
         catch_up_s=1.0,
         eval_episodes=5,
+        standalone_steps=3,
     )
 
 
@@ -257,6 +262,8 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     rows = read_metrics(run_dir / "metrics.jsonl")
     final = rows[-ROLLING_EPISODES:]
     policy, _, iteration = trained_policy(run_dir)
+    learning = learning_rate(rows)
+    alone = standalone_updates_per_s(run_dir, cfg.standalone_steps) if cfg.standalone_steps > 0 and learning else 0.0
     result = evaluate(policy.eval(), task, cfg.eval_episodes)
     cell = {
         "task": task,
@@ -269,6 +276,10 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         # How much the learner got: per second of this cell's training and per env step (the paper's ~2.2).
         "learner_updates_per_s": iteration / rows[-1]["wall_s"] if rows and rows[-1]["wall_s"] > 0 else 0.0,
         "updates_per_env_step": iteration / rows[-1]["env_steps"] if rows and rows[-1]["env_steps"] else 0.0,
+        # Updates/s once learning had begun, against the same update timed alone after the cell (its cache full).
+        "learner_updates_per_s_learning": learning,
+        "standalone_updates_per_s": alone,
+        "ratio_to_standalone": learning / alone if alone > 0 else None,
         "train_wall_s": rows[-1]["wall_s"] if rows else 0.0,
         "loop_hz": (rows[-1]["env_steps"] / rows[-1]["wall_s"]) if rows and rows[-1]["wall_s"] > 0 else 0.0,
         "final10_successes": sum(r["autonomous_success"] for r in final),
@@ -291,6 +302,18 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     }
     done.write_text(json.dumps(cell, indent=2))
     return cell
+
+
+def learning_rate(rows: list[dict]) -> float:
+    """Learner updates per second of wall time from the first episode that ended with the learner updating
+    to the last (0 when it never updated): the cell's speed with the start-up left out."""
+    started = [r for r in rows if float(r.get("learner", {}).get("iteration", 0)) > 0]
+    if len(started) < 2:
+        return 0.0
+    first, last = started[0], started[-1]
+    seconds = last["wall_s"] - first["wall_s"]
+    updates = float(last["learner"]["iteration"]) - float(first["learner"]["iteration"])
+    return updates / seconds if seconds > 0 else 0.0
 
 
 def machine_summary() -> dict:

@@ -396,3 +396,16 @@ def test_a_study_piece_set_on_top_of_the_recipe_is_recorded_reported_and_kept_ap
     assert "1 of 2 cells finished" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="unknown setting 'learner.lamda_q'"):
         main([*args, "--recipe", "stable", "--set", "learner.lamda_q=0", "--report-only"])
+
+
+def test_a_cells_learning_rate_leaves_out_the_time_before_the_first_update():
+    from console.bench.success import learning_rate
+
+    rows = [
+        {"wall_s": 10.0, "learner": {"iteration": 0.0}},
+        {"wall_s": 30.0, "learner": {"iteration": 4.0}},  # learning began during this episode
+        {"wall_s": 50.0, "learner": {"iteration": 24.0}},
+        {"wall_s": 70.0, "learner": {"iteration": 44.0}},
+    ]
+    assert learning_rate(rows) == 1.0  # (44 - 4) updates in (70 - 30) s
+    assert learning_rate(rows[:2]) == 0.0 and learning_rate([]) == 0.0  # too little to time

@@ -212,6 +212,12 @@ def test_a_bench_cell_trains_evaluates_and_records_its_protocol(tiny_prior_and_d
     assert cell["task_version"] == sim.TASKS["centrifuge_tube_load"].version
     # The sitting's wall time covers training and evaluation; a fresh cell is not a resumed one.
     assert cell["sitting"]["wall_s"] >= cell["train_wall_s"] > 0 and cell["sitting"]["resumed"] is False
+    # The learner's speed once learning began, against the same update timed alone after the cell.
+    if cell["learner_updates_per_s_learning"] > 0:
+        assert cell["standalone_updates_per_s"] > 0
+        assert cell["ratio_to_standalone"] == cell["learner_updates_per_s_learning"] / cell["standalone_updates_per_s"]
+    else:
+        assert cell["standalone_updates_per_s"] == 0.0 and cell["ratio_to_standalone"] is None
     folder = tmp_path / "runs" / "centrifuge_tube_load" / "rl-cp" / "s0"
     assert json.loads((folder / SETTINGS_FILE).read_text())["task_version"] == cell["task_version"]
     assert len(list((tmp_path / "demos" / "centrifuge_tube_load").glob("*.mcap"))) == 10
