@@ -29,7 +29,7 @@ from torch import Tensor
 
 from graft_core import losses
 from graft_core.config import RunConfig
-from graft_core.model.critics import TwinCritic, make_target, polyak_update
+from graft_core.model.critics import critic_obs, make_critics, make_target, polyak_update
 from graft_core.model.policy import GraftPolicy
 from graft_core.prefix_cache import PrefixKVCache
 from graft_core.prefix_source import CachedPrefix, FreshPrefix, PrefixSource
@@ -128,19 +128,11 @@ class Learner:
         self.policy, self.buffers, self.cfg, self.device = policy, buffers, cfg, device
         self.prefix_source = prefix_source or make_prefix_source(policy, buffers, cfg, device)
         self.publisher = publisher or WeightPublisher()
-        expert = cfg.model.expert
         with torch.random.fork_rng(devices=[]):  # the critics' initial weights follow the run's seed
             torch.default_generator.manual_seed(cfg.seed + CRITIC_INIT_SEED_OFFSET)
-            tokens = cfg.learner.critic_input == "view_tokens"
-            self.critic = TwinCritic(
-                cfg.model.critic,
-                policy.prefix.width,
-                expert.state_dim,
-                expert.horizon,
-                expert.action_dim,
-                num_tokens=len(policy.prefix.views) * policy.cfg.prefix.patches_per_view if tokens else None,
-                token_width=cfg.learner.critic_token_width if tokens else None,
-            ).to(device)
+            prefix_cfg = policy.cfg.prefix
+            self.critic = make_critics(cfg, policy.prefix.width, policy.prefix.views, prefix_cfg.patches_per_view)
+            self.critic = self.critic.to(device)
         self.critic_target = make_target(self.critic)
         lcfg = cfg.learner
         self.actor_opt = torch.optim.Adam(policy.trainable_parameters(), lr=lcfg.actor_lr)
@@ -232,9 +224,7 @@ class Learner:
     def critic_obs(self, prefix: PrefixOutput) -> Tensor:
         """What the critics read of a prefix output: the pooled context (B, d), or with `critic_input`
         "view_tokens" every view's patch tokens stacked (B, V, P, d)."""
-        if self.cfg.learner.critic_input == "view_tokens":
-            return torch.stack([prefix.view_tokens[v] for v in self.policy.prefix.views], dim=1)
-        return prefix.context
+        return critic_obs(prefix, self.cfg.learner.critic_input, self.policy.prefix.views)
 
     def q_value(self, prefix: PrefixOutput, state: Tensor, actions: Tensor) -> Tensor:
         """The critics' mean value (B,) of chunks `actions` (B, H, A) at prefix outputs and raw states (B, 8)."""
@@ -459,7 +449,8 @@ class Learner:
                 self.version_offset = logged - self.iteration + 1
 
     def publish(self) -> None:
-        self.publisher.publish(self.policy.trainable_state_dict(), version=self.version)
+        critic = {k: v.detach().clone() for k, v in self.critic.state_dict().items()}
+        self.publisher.publish(self.policy.trainable_state_dict(), version=self.version, critic=critic)
 
     def add_online_episode(self, record: EpisodeRecord) -> int:
         """A finished online episode into replay; the prefix outputs the actor shipped with it (if any) go into

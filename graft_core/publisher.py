@@ -12,6 +12,8 @@ from torch import Tensor
 class WeightSnapshot:
     version: int  # the learner iteration at which they were published (plus a resumed run's offset)
     state: dict[str, Tensor]  # detached copies; never mutated after publication
+    # The critics' weights at the same iteration (the console shows their value of the chunk in use).
+    critic: dict[str, Tensor] | None = None
 
 
 class WeightPublisher:
@@ -25,8 +27,8 @@ class WeightPublisher:
         self._lock = threading.Lock()
         self._latest: WeightSnapshot | None = None
 
-    def publish(self, state: dict[str, Tensor], version: int) -> None:
-        snapshot = WeightSnapshot(version=version, state=state)
+    def publish(self, state: dict[str, Tensor], version: int, critic: dict[str, Tensor] | None = None) -> None:
+        snapshot = WeightSnapshot(version=version, state=state, critic=critic)
         with self._lock:
             self._latest = snapshot
 

@@ -355,6 +355,8 @@ class RunManager:
                 env_steps=runtime.env_steps,
                 wall_s=runtime.wall_s,
                 policy_version=runtime.actor.policy_version,
+                # The critics' value of the chunk in use (None until the actor holds their weights).
+                chunk_value=None if runtime.actor.last_chunk is None else runtime.actor.last_chunk.value,
                 rolling=runtime.metrics.rolling(),
                 learner=learner,
                 replay={k.removeprefix("replay/"): int(v) for k, v in learner.items() if k.startswith("replay/")},

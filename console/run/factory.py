@@ -24,6 +24,7 @@ from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior, prior_id
 from graft_core.config import ModelConfig, RunConfig, method_config
 from graft_core.episode_log import EpisodeLogError, list_episode_logs, load_episodes, read_episode
 from graft_core.learner import Learner
+from graft_core.model.critics import ChunkValue, make_critics
 from graft_core.model.policy import GraftPolicy
 from graft_core.model.prefix import register_task_instructions
 from graft_core.overrides import apply_overrides
@@ -262,7 +263,9 @@ def build_run(
     logged_version = max((int(r["policy_version"]) for r in rows), default=0)
     if learner is None:  # made before the actor takes `policy`: a thread's learner trains its own copy
         learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)
-    actor = ChunkActor(policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed, device=spec.device)
+    actor = ChunkActor(
+        policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed, device=spec.device, value=chunk_value(cfg, policy)
+    )
     person = person if person is not None else OverrideChannel()
     human = None
     if spec.simulated_human:
@@ -292,6 +295,14 @@ def build_run(
     for row in rows[-10:]:
         runtime.metrics.window.append(_outcome(row))
     return Run(spec, run_dir, env, runtime, person, human, cfg)
+
+
+def chunk_value(cfg: RunConfig, policy) -> ChunkValue:
+    """The run's critics on the actor's side, to value each chunk it samples once the learner's weights arrive."""
+    prefix = policy.cfg.prefix
+    critic = make_critics(cfg, policy.prefix.width, policy.prefix.views, prefix.patches_per_view)
+    critic = critic.to(next(policy.parameters()).device)
+    return ChunkValue(critic, cfg.learner.critic_input, policy.prefix.views, policy.head.expert.state_norm)
 
 
 def make_learner_link(

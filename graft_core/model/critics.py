@@ -10,7 +10,8 @@ import copy
 import torch
 from torch import Tensor, nn
 
-from graft_core.config import CriticConfig
+from graft_core.config import CriticConfig, RunConfig
+from graft_core.types import PrefixOutput
 
 
 class TwinCritic(nn.Module):
@@ -74,3 +75,55 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """target <- (1 - tau) target + tau online."""
     for t, o in zip(target.parameters(), online.parameters(), strict=True):
         t.lerp_(o, tau)
+
+
+def make_critics(cfg: RunConfig, context_dim: int, views: tuple[str, ...], patches_per_view: int) -> TwinCritic:
+    """The run's critics, reading the pooled context (d = `context_dim`) or, with `learner.critic_input`
+    "view_tokens", every view's patch tokens."""
+    expert, tokens = cfg.model.expert, cfg.learner.critic_input == "view_tokens"
+    return TwinCritic(
+        cfg.model.critic,
+        context_dim,
+        expert.state_dim,
+        expert.horizon,
+        expert.action_dim,
+        num_tokens=len(views) * patches_per_view if tokens else None,
+        token_width=cfg.learner.critic_token_width if tokens else None,
+    )
+
+
+def critic_obs(prefix: PrefixOutput, critic_input: str, views: tuple[str, ...]) -> Tensor:
+    """What the critics read of a prefix output: the pooled context (B, d), or with `critic_input`
+    "view_tokens" every view's patch tokens stacked (B, V, P, d)."""
+    if critic_input == "view_tokens":
+        return torch.stack([prefix.view_tokens[v] for v in views], dim=1)
+    return prefix.context
+
+
+class ChunkValue:
+    """The learner's critics on the actor's side: their mean value of the chunks the actor samples, loaded
+    from the learner's published snapshots (`load`); None until the first one arrives."""
+
+    def __init__(self, critic: TwinCritic, critic_input: str, views: tuple[str, ...], state_norm: nn.Module) -> None:
+        self.critic, self.critic_input, self.views, self.state_norm = critic.eval(), critic_input, views, state_norm
+        self.loaded = False
+
+    def load(self, state: dict[str, Tensor]) -> None:
+        """The critics' weights; a state of other names or shapes raises, leaving the critics as they were."""
+        own = self.critic.state_dict()
+        if set(state) != set(own):
+            raise ValueError(f"critic weights do not match: {sorted(set(own) ^ set(state))[:5]}")
+        for name, value in state.items():
+            if value.shape != own[name].shape:
+                shapes = f"{tuple(value.shape)}, expected {tuple(own[name].shape)}"
+                raise ValueError(f"critic weight {name} has shape {shapes}")
+        self.critic.load_state_dict(state)
+        self.loaded = True
+
+    @torch.no_grad()
+    def __call__(self, prefix: PrefixOutput, state: Tensor, actions: Tensor) -> Tensor | None:
+        """The critics' mean value (B,) of chunks `actions` (B, H, A) at `prefix` and raw states (B, 8)."""
+        if not self.loaded:
+            return None
+        obs = critic_obs(prefix, self.critic_input, self.views)
+        return self.critic(obs, self.state_norm(state), actions).mean(0)

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from graft_core.model.critics import ChunkValue
 from graft_core.model.obs import batch_from_observations
 from graft_core.model.policy import GraftPolicy, PolicyOutput
 from graft_core.publisher import WeightPublisher
@@ -38,14 +39,23 @@ class ChunkInfo:
     attention: dict[str, np.ndarray]  # view -> (N, P): raw anchor attention A^v, or (1, P) action-token attention
     attention_kind: str  # "anchors" or "action tokens (final layer)"
     latency_s: float
+    value: float | None = None  # the critics' mean Q of this chunk (None until the actor holds their weights)
 
 
 class ChunkActor:
-    def __init__(self, policy: GraftPolicy, execute_steps: int, seed: int = 0, device: str = "cpu") -> None:
+    def __init__(
+        self,
+        policy: GraftPolicy,
+        execute_steps: int,
+        seed: int = 0,
+        device: str = "cpu",
+        value: ChunkValue | None = None,
+    ) -> None:
+        """`value`: the run's critics, loaded from the learner's snapshots, to value each chunk sampled."""
         if not 1 <= execute_steps <= policy.cfg.expert.horizon:
             raise ValueError(f"execute_steps must be in [1, {policy.cfg.expert.horizon}], got {execute_steps}")
         self.policy = policy.eval()
-        self.execute_steps, self.device = execute_steps, device
+        self.execute_steps, self.device, self.value = execute_steps, device, value
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.queue: collections.deque[np.ndarray] = collections.deque()
         self.policy_version = 0
@@ -80,6 +90,11 @@ class ChunkActor:
             warnings.warn(self.refused, stacklevel=2)
             return False
         self.policy_version = snapshot.version
+        if self.value is not None and snapshot.critic is not None:
+            try:
+                self.value.load(snapshot.critic)
+            except (ValueError, RuntimeError) as err:  # the policy's weights stand; the chunks go unvalued
+                warnings.warn(f"critic weights of version {snapshot.version} refused: {err}", stacklevel=2)
         return True
 
     def reset(self) -> None:
@@ -145,7 +160,9 @@ class ChunkActor:
         chunk = out.actions[row].cpu().numpy()  # (H, A)
         attention = {v: a[row].cpu().numpy() for v, a in self.policy.patch_attention(out).items()}
         kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
-        info = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start)
+        value = None if self.value is None else self.value(prefix, batch.state, out.actions[row : row + 1])
+        value = None if value is None else float(value[0])
+        info = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start, value)
         for listener in self.chunk_listeners:
             listener(info)
         return chunk, info

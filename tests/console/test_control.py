@@ -59,7 +59,7 @@ class FakeRuntime:
 
     def __init__(self) -> None:
         self.reset_requested = threading.Event()
-        self.actor = SimpleNamespace(policy_version=0)
+        self.actor = SimpleNamespace(policy_version=0, last_chunk=None)
         self.metrics = SimpleNamespace(rolling=dict)
         self.learner = SimpleNamespace(stats=dict)
 

@@ -65,3 +65,13 @@ def test_the_grounding_bench_reads_only_the_chunks_since_its_last_reading():
     assert (first["chunks"], second["chunks"], seen) == (1, 1, 2)
     assert first["side"]["share"] == pytest.approx(0.0) and second["side"]["share"] == pytest.approx(1.0)
     assert second["learner_updates"] == 7 and second["policy_version"] == 5 and "wrist" not in second
+
+
+def test_the_console_status_carries_the_critics_value_of_the_chunk_in_use(live):
+    from console.viewer.status_panel import critics_line
+
+    _, manager = live
+    value = wait_for(lambda: manager.status().get("chunk_value"), 60)  # once the actor holds published critics
+    assert np.isfinite(value)
+    line = critics_line({"critic/q_mean": 0.5}, value)
+    assert f"this chunk Q {value:.2f}" in line and "replay Q 0.50" in line
