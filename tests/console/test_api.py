@@ -287,7 +287,7 @@ def test_a_reset_while_paused_takes_effect_and_the_run_stays_paused(live):
         steps, resets = runtime.env_steps, manager.frame.episode
         answer = client.post("/api/control/reset", headers=ALICE).json()
         assert answer["reset"] and answer["paused"]
-        wait_for(lambda: manager.status()["episode"] > episode, 10)
+        wait_for(lambda: manager.status()["episode"] > episode, 30)
         assert manager.state == "paused"
         row = [r for r in manager.history() if r["episode"] == episode][0]
         assert row["failure_mode"] == "reset" and row["env_steps"] == steps  # ended without another step

@@ -17,6 +17,7 @@ from graft_core.config import method_config  # noqa: E402
 from graft_core.model.paligemma_presets import PRESETS, paligemma_config, sized_model_config  # noqa: E402
 
 
+@pytest.mark.slow  # about 25 s: six learner configurations timed on a PaliGemma prefix
 def test_bench_learner_times_every_row_on_a_paligemma_prefix(tmp_path, capsys):
     out = tmp_path / "learner.json"
     args = ["bench", "learner", "--backbone", "paligemma", "--config", "tiny", "--steps", "2", "--batch-size", "4"]
