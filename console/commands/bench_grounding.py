@@ -14,8 +14,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from console.commands.bench import write_figures
 
 
@@ -29,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _reading(manager, since: int, started: float) -> tuple[dict, int]:
     """The chunks measured since chunk `since`: each view's mean share and chance; and the new count."""
+    from console.live.grounding_meter import mean_by_view
+
     chunks = list(manager.grounding.chunks)
     # The meter keeps a bounded history; readings count from what it still holds.
     new = chunks[min(since, len(chunks)) :]
@@ -39,12 +39,8 @@ def _reading(manager, since: int, started: float) -> tuple[dict, int]:
         "policy_version": manager.run.runtime.actor.policy_version,
         "episodes": manager.run.runtime.episode_index,
         "chunks": len(new),
+        **mean_by_view(new, list(manager.run.config.model.prefix.views)),
     }
-    for view in manager.run.config.model.prefix.views:
-        shares = [c.share[view] for c in new if view in c.share]
-        if shares:
-            chance = [c.chance[view] for c in new if view in c.chance]
-            row[view] = {"share": float(np.mean(shares)), "chance": float(np.mean(chance))}
     return row, len(chunks)
 
 

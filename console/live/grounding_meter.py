@@ -51,15 +51,18 @@ class GroundingMeter:
                 self.chunks.append(ChunkGrounding(time.time(), share, chance))
 
     def figures(self, last: int = RECENT_CHUNKS) -> dict:
-        """The mean over the last `last` chunks, per view: {"chunks": n, "kind": ..., view: {"share", "chance"}}."""
+        """The mean over the last `last` chunks, per view: {"chunks": n, view: {"share", "chance"}}."""
         with self._lock:
             recent = list(self.chunks)[-last:]
-        figures: dict = {"chunks": len(recent)}
-        for view in self.views:
-            shares = [c.share[view] for c in recent if view in c.share]
-            if shares:
-                figures[view] = {
-                    "share": float(np.mean(shares)),
-                    "chance": float(np.mean([c.chance[view] for c in recent if view in c.chance])),
-                }
-        return figures
+        return {"chunks": len(recent), **mean_by_view(recent, self.views)}
+
+
+def mean_by_view(chunks: list[ChunkGrounding], views: list[str]) -> dict[str, dict[str, float]]:
+    """Per view measured in any of `chunks`: the mean share of attention inside the regions, and of chance."""
+    means = {}
+    for view in views:
+        shares = [c.share[view] for c in chunks if view in c.share]
+        if shares:
+            chance = [c.chance[view] for c in chunks if view in c.chance]
+            means[view] = {"share": float(np.mean(shares)), "chance": float(np.mean(chance))}
+    return means

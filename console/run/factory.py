@@ -300,7 +300,8 @@ def build_run(
 def chunk_value(cfg: RunConfig, policy) -> ChunkValue:
     """The run's critics on the actor's side, to value each chunk it samples once the learner's weights arrive."""
     prefix = policy.cfg.prefix
-    critic = make_critics(cfg, policy.prefix.width, policy.prefix.views, prefix.patches_per_view)
+    with torch.random.fork_rng(devices=[]):  # its first weights are replaced by the learner's: draw nothing else
+        critic = make_critics(cfg, policy.prefix.width, policy.prefix.views, prefix.patches_per_view)
     critic = critic.to(next(policy.parameters()).device)
     return ChunkValue(critic, cfg.learner.critic_input, policy.prefix.views, policy.head.expert.state_norm)
 

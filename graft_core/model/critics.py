@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from graft_core.config import CriticConfig, RunConfig
+from graft_core.model.weights import check_state_fits
 from graft_core.types import PrefixOutput
 
 
@@ -110,13 +111,7 @@ class ChunkValue:
 
     def load(self, state: dict[str, Tensor]) -> None:
         """The critics' weights; a state of other names or shapes raises, leaving the critics as they were."""
-        own = self.critic.state_dict()
-        if set(state) != set(own):
-            raise ValueError(f"critic weights do not match: {sorted(set(own) ^ set(state))[:5]}")
-        for name, value in state.items():
-            if value.shape != own[name].shape:
-                shapes = f"{tuple(value.shape)}, expected {tuple(own[name].shape)}"
-                raise ValueError(f"critic weight {name} has shape {shapes}")
+        check_state_fits(self.critic.state_dict(), state, "critic weights")
         self.critic.load_state_dict(state)
         self.loaded = True
 

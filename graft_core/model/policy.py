@@ -17,6 +17,7 @@ from graft_core.model.action_expert import ActionExpert
 from graft_core.model.anchors import AnchorOutput, ViewAnchors
 from graft_core.model.heads import ActionHead, make_head
 from graft_core.model.prefix import PrefixEncoder, TinyVLMPrefix
+from graft_core.model.weights import check_state_fits
 from graft_core.types import ObsBatch, PrefixOutput
 
 
@@ -121,18 +122,6 @@ class GraftPolicy(nn.Module):
 
     def load_trainable_state_dict(self, state: dict[str, Tensor]) -> None:
         own_state = {k: v for k, v in self.state_dict().items() if not k.startswith("prefix.")}
-        own = set(own_state)
-        if set(state) != own:
-            missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)
-            raise ValueError(
-                f"trainable weights do not match this policy: missing {missing[:5]}, unexpected {unexpected[:5]}"
-            )
         # Checked whole before any weight is copied, so a refused state leaves the policy as it was.
-        for name, value in state.items():
-            mine = own_state[name]
-            if value.shape != mine.shape:
-                shapes = f"{tuple(value.shape)}, expected {tuple(mine.shape)}"
-                raise ValueError(f"trainable weight {name} has shape {shapes}")
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                raise ValueError(f"trainable weight {name} holds non-finite values")
+        check_state_fits(own_state, state, "trainable weights of this policy", finite=True)
         self.load_state_dict(state, strict=False)

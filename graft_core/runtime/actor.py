@@ -64,8 +64,8 @@ class ChunkActor:
         self.last_chunk: ChunkInfo | None = None
         self.steps = 0
         # A chunk computed ahead by `prepare`: the observation it was made from, the generator state before it,
-        # the actions to queue and what the console shows of it.
-        self._prepared: tuple[dict, torch.Tensor, np.ndarray, ChunkInfo] | None = None
+        # and the chunk.
+        self._prepared: tuple[dict, torch.Tensor, ChunkInfo] | None = None
         # (seconds, prepared ahead) of the recent chunks taken up: what `graft bench console` reports.
         self.recent_plans: collections.deque[tuple[float, bool]] = collections.deque(maxlen=600)
         # Called with every chunk sampled, in the caller's thread while the environment is still in the state
@@ -110,15 +110,13 @@ class ChunkActor:
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         if not self.queue:
-            prepared, self._prepared = self._prepared, None
-            ahead = prepared is not None and prepared[0] is obs
+            ahead = self._prepared is not None and self._prepared[0] is obs
             if ahead:
-                _, _, chunk, info = prepared
+                info, self._prepared = self._prepared[2], None
             else:
-                if prepared is not None:  # made from another observation: sample again from the same state
-                    self.generator.set_state(prepared[1])
-                chunk, info = self._plan(obs)
-            self.queue.extend(chunk[: self.execute_steps])
+                self._drop_prepared()  # made from another observation: sample again from the same state
+                info = self._plan(obs)
+            self.queue.extend(info.actions[: self.execute_steps])
             self.last_chunk = info
             self.recent_plans.append((info.latency_s, ahead))
         self.steps += 1
@@ -131,8 +129,7 @@ class ChunkActor:
         if self.queue or self._prepared is not None:
             return
         state = self.generator.get_state()
-        chunk, info = self._plan(obs)
-        self._prepared = (obs, state, chunk, info)
+        self._prepared = (obs, state, self._plan(obs))
 
     def _drop_prepared(self) -> None:
         if self._prepared is not None:
@@ -152,8 +149,8 @@ class ChunkActor:
             self._encoded = (obs, batch, self.policy.encode(batch))
         return self._encoded[1], self._encoded[2]
 
-    def _plan(self, obs: dict) -> tuple[np.ndarray, ChunkInfo]:
-        """A chunk (H, A) for `obs`, and what the console shows of it."""
+    def _plan(self, obs: dict) -> ChunkInfo:
+        """A chunk for `obs` (its actions (H, A)) with what the console shows of it."""
         start = time.perf_counter()
         batch, prefix = self._encoded_prefix(obs)
         out, row = self._sample(batch, prefix)
@@ -165,7 +162,7 @@ class ChunkActor:
         info = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start, value)
         for listener in self.chunk_listeners:
             listener(info)
-        return chunk, info
+        return info
 
     def _sample(self, batch: ObsBatch, prefix: PrefixOutput) -> tuple[PolicyOutput, int]:
         """Chunks for the one observation in `batch` (its prefix pass: `prefix`), and the row of them to run

@@ -63,7 +63,7 @@ def test_grounding_is_chance_for_uniform_attention_and_the_coverage_of_a_focused
             self.inside = inside
 
         def _plan(self, obs):
-            chunk, info = super()._plan(obs)
+            info = super()._plan(obs)
             masks, valid = seen["env"].proposal_masks(noisy=False)  # (V, K, P), (V, K)
             for vi, (view, rows) in enumerate(info.attention.items()):
                 if not self.inside:
@@ -74,7 +74,7 @@ def test_grounding_is_chance_for_uniform_attention_and_the_coverage_of_a_focused
                     focused[:, int(np.argmax(union))] = 1.0
                     best.setdefault(view, []).append(float(union.max()))
                     info.attention[view] = focused
-            return chunk, info
+            return info
 
     torch.manual_seed(0)
     policy = GraftPolicy(tiny_run_config("graft").model).eval()

@@ -6,40 +6,20 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from graft_core.learner import Learner
-from graft_core.model.policy import GraftPolicy
 from graft_core.prefix_source import FreshPrefix
-from graft_core.replay.buffer import ReplayBuffers
 from graft_core.replay.windows import frame_key
-from graft_core.runtime.actor import ChunkActor
-from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
 from graft_core.runtime.shipping import pack_episode, unpack_episode
 from graft_core.synthetic import synthetic_episode
-from tests.core.toy_env import ToyReachEnv
+from tests.core.test_runtime import _runtime
 from tests.tiny_config import tiny_run_config
+
+DEMO_FRAMES = 2 * 13  # test_runtime's two 12-step demonstrations: the frames no actor ever saw
 
 
 def _run(tmp_path, ship: str | None, steps: int = 40):
-    cfg = tiny_run_config("graft")
-    torch.manual_seed(0)
-    learner_policy = GraftPolicy(cfg.model)
-    actor_policy = GraftPolicy(cfg.model)
-    actor_policy.load_state_dict(learner_policy.state_dict())
-    buffers = ReplayBuffers.from_run_config(cfg)
-    rng = np.random.default_rng(0)
-    buffers.add_demonstration(synthetic_episode("demo0", 12, cfg.model.prefix, rng, demonstration=True))
-    learner = Learner(learner_policy, buffers, cfg)
-    env = ToyReachEnv(image_size=cfg.model.prefix.image_size)
-    runtime = AdaptationRuntime(
-        env,
-        ChunkActor(actor_policy, execute_steps=5),
-        learner,
-        tmp_path,
-        RuntimeConfig(updates_per_env_step=0.5, ship_prefix_dtype=ship),
-        meta={"task": "toy", "method": "graft"},
-    )
+    runtime = _runtime(tmp_path, with_human=False, ratio=0.5, ship_prefix_dtype=ship)
     rows = runtime.run(max_env_steps=steps)
-    return learner, rows
+    return runtime.learner.learner, rows
 
 
 def test_shipped_frames_are_in_the_cache_and_no_update_runs_the_prefix_for_them(tmp_path):
@@ -48,8 +28,8 @@ def test_shipped_frames_are_in_the_cache_and_no_update_runs_the_prefix_for_them(
     online_frames = sum(r["length"] + 1 for r in rows)
     assert stats["supplied"] == online_frames  # every observation of every finished episode, s_0 .. s_T
     assert learner.iteration > 0
-    # The only frames updates had to run the prefix for are the demonstration's 13.
-    assert stats["misses"] <= 13
+    # The only frames updates had to run the prefix for are the demonstrations'.
+    assert stats["misses"] <= DEMO_FRAMES
     # What the actor shipped is what the learner would have computed (bf16 values of the same pass).
     keys = [frame_key("ep000000", t) for t in range(rows[0]["length"] + 1)]
     cached = learner.prefix_source.get(keys).to_tensors()
@@ -61,7 +41,7 @@ def test_shipped_frames_are_in_the_cache_and_no_update_runs_the_prefix_for_them(
 def test_without_shipping_the_learner_runs_the_prefix_itself(tmp_path):
     learner, rows = _run(tmp_path, ship=None)
     stats = learner.prefix_source.cache.stats()
-    assert stats["supplied"] == 0 and stats["misses"] > 13
+    assert stats["supplied"] == 0 and stats["misses"] > DEMO_FRAMES
 
 
 def test_a_shipped_prefix_crosses_the_process_boundary_with_its_episode():

@@ -22,7 +22,7 @@ from tests.core.toy_env import ToyReachEnv
 from tests.tiny_config import tiny_run_config
 
 
-def _runtime(tmp_path, with_human=True, ratio=1.0, handback_after=1):
+def _runtime(tmp_path, with_human=True, ratio=1.0, handback_after=1, ship_prefix_dtype=None):
     cfg = tiny_run_config("graft")
     torch.manual_seed(0)
     learner_policy = GraftPolicy(cfg.model)
@@ -47,7 +47,7 @@ def _runtime(tmp_path, with_human=True, ratio=1.0, handback_after=1):
         actor,
         learner,
         tmp_path,
-        RuntimeConfig(updates_per_env_step=ratio),
+        RuntimeConfig(updates_per_env_step=ratio, ship_prefix_dtype=ship_prefix_dtype),
         human,
         meta={"task": "toy", "method": "graft"},
     )
