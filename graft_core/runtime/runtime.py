@@ -153,7 +153,8 @@ class AdaptationRuntime:
                 if recorder.length > 0:
                     truncated = True
                     break
-                self._reset_request.clear()
+                self._reset_request.clear()  # the episode is a fresh one already
+                continue  # and a pause that woke for the reset must hold again before any action
             action, intervened = self._choose(obs)
             obs, reward, terminated, truncated, info = self.env.step(action)
             self.env_steps += 1

@@ -279,11 +279,15 @@ def test_mark_success_ends_the_episode_with_that_outcome(live):
 def test_a_reset_while_paused_takes_effect_and_the_run_stays_paused(live):
     client, manager = live
     runtime, episodes_thread = manager.run.runtime, manager._thread  # the thread that steps the environment
-    episode = manager.status()["episode"]
-    wait_for(lambda: manager.status()["episode"] == episode and manager.frame.episode_step >= 2, 10, 0.01)
-    assert client.post("/api/run/pause").status_code == 200
-    try:
+    for _ in range(5):  # until the pause holds an episode that has taken steps (not one just begun)
+        episode = manager.status()["episode"]
+        wait_for(lambda: manager.live.episode == episode and manager.frame.episode_step >= 2, 30, 0.01)
+        assert client.post("/api/run/pause").status_code == 200
         wait_for(lambda: blocked_in_hold(episodes_thread), 10, 0.005)  # the pause holds it before its next step
+        if manager.live.episode == episode == manager.status()["episode"] and manager.frame.episode_step > 0:
+            break
+        assert client.post("/api/run/resume").status_code == 200
+    try:
         steps, resets = runtime.env_steps, manager.frame.episode
         answer = client.post("/api/control/reset", headers=ALICE).json()
         assert answer["reset"] and answer["paused"]

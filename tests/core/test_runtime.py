@@ -180,15 +180,17 @@ def test_a_verdicts_author_reaches_the_episode_log(tmp_path):
 
 
 class _HoldingEnv(ToyReachEnv):
-    """Records the order of `hold()` and steps; asks for a reset from inside the hold at step 3 (as when paused)."""
+    """Records the order of `hold()` and steps; asks once for a reset from inside the hold at step `reset_at`
+    (as a person does while the run is paused)."""
 
-    def __init__(self, runtime_ref, **kw):
+    def __init__(self, runtime_ref, reset_at=3, **kw):
         super().__init__(**kw)
-        self.calls, self.runtime_ref = [], runtime_ref
+        self.calls, self.runtime_ref, self.reset_at, self.asked = [], runtime_ref, reset_at, False
 
     def hold(self):
         self.calls.append(("hold", self.steps))
-        if self.steps == 3 and len(self.runtime_ref) and not self.runtime_ref[0]._reset_request.is_set():
+        if self.steps == self.reset_at and not self.asked:
+            self.asked = True
             self.runtime_ref[0].request_reset()
 
     def step(self, action):
@@ -221,3 +223,16 @@ def test_the_runtime_holds_before_choosing_and_a_reset_during_the_hold_takes_eff
     assert env.calls[:6] == [("hold", 0), ("choose", 0), ("step", 0), ("hold", 1), ("choose", 1), ("step", 1)]
     # The reset asked for during the hold at step 3 ended the episode there, without another step.
     assert env.calls[-1] == ("hold", 3) and row["length"] == 3 and row["failure_mode"] == "reset"
+
+
+def test_a_reset_during_the_hold_before_an_episodes_first_step_is_dropped_and_the_runtime_holds_again(tmp_path):
+    # The episode is already fresh, so there is nothing to end; but the hold must be asked again before an
+    # action is chosen: a paused run that is woken for the reset stays paused, no step taken.
+    runtime = _runtime(tmp_path, with_human=False, ratio=None)
+    ref = []
+    env = _HoldingEnv(ref, reset_at=0, image_size=runtime.env.image_size)
+    runtime.env, runtime.intervener = env, _Watcher(env)
+    ref.append(runtime)
+    row = runtime.run_episode(seed=0)
+    assert env.calls[:4] == [("hold", 0), ("hold", 0), ("choose", 0), ("step", 0)]
+    assert row["failure_mode"] != "reset" and not runtime._reset_request.is_set()
