@@ -281,7 +281,7 @@ def test_a_reset_while_paused_takes_effect_and_the_run_stays_paused(live):
     runtime, episodes_thread = manager.run.runtime, manager._thread  # the thread that steps the environment
     for _ in range(5):  # until the pause holds an episode that has taken steps (not one just begun)
         episode = manager.status()["episode"]
-        wait_for(lambda: manager.live.episode == episode and manager.frame.episode_step >= 2, 30, 0.01)
+        wait_for(lambda e=episode: manager.live.episode == e and manager.frame.episode_step >= 2, 30, 0.01)
         assert client.post("/api/run/pause").status_code == 200
         wait_for(lambda: blocked_in_hold(episodes_thread), 10, 0.005)  # the pause holds it before its next step
         if manager.live.episode == episode == manager.status()["episode"] and manager.frame.episode_step > 0:
