@@ -49,12 +49,15 @@ import torch
 from torch import Tensor
 
 from graft_core.checkpoint import (
+    PRIOR_KIND,
+    WEIGHTS_FILE,
     CheckpointError,
     PriorModel,
     load_state_checked,
     model_config_from_dict,
     model_config_to_dict,
     prior_config,
+    prior_identity,
     read_checkpoint,
     save_prior,
 )
@@ -221,6 +224,16 @@ def fresh_prior(
     return prior, optimizer, torch.Generator().manual_seed(cfg.seed)
 
 
+def _load_init(prior: PriorModel, init: str | Path, model_cfg: ModelConfig) -> None:
+    """Overwrite a fresh prior's weights (state statistics included) with those of the prior in `init`."""
+    state, init_cfg, _ = read_checkpoint(init, kind=PRIOR_KIND)
+    if prior_config(init_cfg) != model_cfg:
+        raise CheckpointError(
+            Path(init), "its model config differs from this run's; start from a prior made with the same model flags"
+        )
+    load_state_checked(prior, state, Path(init) / WEIGHTS_FILE)
+
+
 def learning_rate(step: int, cfg: PretrainConfig) -> float:
     """Linear warm-up over warmup_steps, then cosine decay to min_lr_ratio * lr at cfg.steps."""
     if step < cfg.warmup_steps:
@@ -284,8 +297,8 @@ def _resume(
     """Restore weights, optimizer and generator; returns the step and the loss it was saved at."""
     state, _, config = read_checkpoint(directory)
     saved = _with_defaults(config.get("meta", {}))
-    for key in ("pretrain", "model", "data"):
-        if saved.get(key) != run_meta[key]:
+    for key in ("pretrain", "model", "data", "init"):
+        if saved.get(key) != run_meta.get(key):
             raise CheckpointError(
                 directory,
                 f"cannot resume: its {key} settings differ from this run's "
@@ -318,10 +331,13 @@ def pretrain(
     out_dir: str | Path,
     meta: dict | None = None,
     progress: ProgressFn | None = None,
+    init: str | Path | None = None,
 ) -> PretrainResult:
     """Train a prior on demonstration `records` (resuming from out_dir's latest checkpoint) and write it
     to `<out_dir>/prior/` in float32. `meta` (command, data description) is stored with it; `progress`
-    is called after every step with the step count and that step's losses."""
+    is called after every step with the step count and that step's losses. `init` names a prior folder
+    to start from instead of fresh weights (per-task fine-tuning of a shared prior): its model config must
+    equal `model_cfg`, and its state statistics are kept, since its weights were trained on them."""
     started = time.perf_counter()
     out_dir = Path(out_dir)
     if cfg.lambda_lookahead > 0 and model_cfg.expert.keypoints < 1:
@@ -337,9 +353,13 @@ def pretrain(
         "model": dataclasses.asdict(model_cfg),
         "data": data_summary(records, dataset),
     }
+    if init is not None:
+        run_meta["init"] = {"dir": str(init), **prior_identity(init)}
     run_meta = json.loads(json.dumps(run_meta))  # as it reads back from the JSON on resume
 
     prior, optimizer, generator = fresh_prior(model_cfg, cfg, dataset)
+    if init is not None:
+        _load_init(prior, init, model_cfg)
     register_task_instructions(prior.prefix, [r.observations[0]["instruction"] for r in records if r.observations])
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)

@@ -111,6 +111,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--backbone-path", default=None, help="local PaliGemma / pi0 folder (never downloaded)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="start from this prior's weights instead of fresh ones (per-task fine-tuning of the shared prior; "
+        "the model flags must be those it was made with)",
+    )
+    parser.add_argument(
         "--export", type=Path, default=None, help="also write the prior here (e.g. graft_core/assets/prior)"
     )
     parser.add_argument(
@@ -190,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from graft_core.checkpoint import read_config, save_prior
+    from graft_core.checkpoint import CheckpointError, read_config, save_prior
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
@@ -256,7 +263,10 @@ def run(args: argparse.Namespace) -> int:
             figures["ahead"] = f"{info['lookahead']:.3f}"
         bar.set_postfix(figures)
 
-    result = pretrain(records, model_cfg, cfg, args.out, meta=meta, progress=progress)
+    try:
+        result = pretrain(records, model_cfg, cfg, args.out, meta=meta, progress=progress, init=args.init)
+    except CheckpointError as err:
+        raise SystemExit(f"graft pretrain: {err}") from None
     bar.close()
     ran = result.steps - result.resumed_from
     seconds = time.perf_counter() - started

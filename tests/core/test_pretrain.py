@@ -233,3 +233,24 @@ def test_the_lookahead_objective_trains_the_keypoints_of_both_experts(model_cfg,
     assert len(terms) == 3 and all(np.isfinite(terms))
     with pytest.raises(ValueError, match="needs keypoints"):
         pretrain(_records(model_cfg), model_cfg, _cfg(steps=1, lambda_lookahead=1.0), tmp_path / "none")
+
+
+def test_fine_tuning_starts_from_the_given_prior_and_keeps_its_state_statistics(model_cfg, tmp_path):
+    records = _records(model_cfg)
+    base = pretrain(records, model_cfg, _cfg(steps=4, checkpoint_every=100), tmp_path / "base")
+    other = _records(model_cfg, episodes=3, length=9)  # another task's data: other state statistics
+    start = pretrain(
+        other, model_cfg, _cfg(steps=1, lr=0.0, checkpoint_every=100), tmp_path / "zero", init=base.prior_dir
+    )
+    expected = base.prior.state_dict()
+    for name, tensor in start.prior.state_dict().items():  # lr 0: the base prior's weights, statistics included
+        assert torch.equal(tensor, expected[name]), name
+    tuned = pretrain(other, model_cfg, _cfg(steps=2, checkpoint_every=1), tmp_path / "tuned", init=base.prior_dir)
+    assert not torch.equal(tuned.prior.prefix.state_dict()["layers.0.q.weight"], expected["prefix.layers.0.q.weight"])
+    # A resume must start from the same prior; a prior of another model is refused with its folder named.
+    pretrain(other, model_cfg, _cfg(steps=2, checkpoint_every=1), tmp_path / "zero2")
+    with pytest.raises(CheckpointError, match="init settings differ"):
+        pretrain(other, model_cfg, _cfg(steps=2, checkpoint_every=1), tmp_path / "zero2", init=base.prior_dir)
+    wider = dataclasses.replace(model_cfg, expert=dataclasses.replace(model_cfg.expert, keypoints=2))
+    with pytest.raises(CheckpointError, match="model config differs"):
+        pretrain(other, wider, _cfg(steps=1), tmp_path / "wide", init=base.prior_dir)
