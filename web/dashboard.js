@@ -10,6 +10,8 @@ const LEASE_S = 10, HEARTBEAT_MS = 3000;
 // The gripper command the key presses send: the robot's current one (status feed) until this tab drives,
 // so taking over holds a grip the policy closed instead of opening it.
 let gripper = 1.0, status = {};
+// A Ray run's workers: the one this tab watches (its camera below), and the remote one it drives, if any.
+let watched = null, drivenWorker = null;
 
 async function call(path, body, msgEl) {
   try {
@@ -100,6 +102,50 @@ function renderStatus(s) {
   if (!mine && typeof s.gripper === "number") gripper = s.gripper;
   $("take").disabled = s.driver !== null && s.driver !== undefined;
   $("back").disabled = $("open").disabled = $("close").disabled = !mine;
+  renderWorkers(s.workers, s.views);
+}
+
+function button(text, onclick, disabled) {
+  const b = document.createElement("button");
+  b.textContent = text;
+  b.disabled = disabled;
+  b.onclick = onclick;
+  return b;
+}
+
+function renderWorkers(workers, views) {
+  $("workers-section").hidden = !workers;
+  if (!workers) return;
+  const remote = workers.filter((w) => w.worker > 0);
+  if (drivenWorker !== null && !remote.some((w) => w.worker === drivenWorker && w.driver === GRAFT.owner)) drivenWorker = null;
+  $("workers").replaceChildren(...workers.map((w) => {
+    const tr = document.createElement("tr"), r = w.rolling || {};
+    const driver = w.driver === null || w.driver === undefined ? "policy" : (w.driver === GRAFT.owner ? "you" : w.driver);
+    for (const value of [w.worker, w.state + (w.error ? " (" + w.error + ")" : ""), fmt(w.episodes, 0),
+      fmt(r.rolling_success), fmt(r.intervention_rate), fmt(w.policy_version, 0), driver]) {
+      tr.appendChild(document.createElement("td")).textContent = String(value);
+    }
+    const cell = tr.appendChild(document.createElement("td"));
+    if (w.worker === 0) { cell.textContent = "the controls above"; return tr; }
+    cell.append(
+      button("Watch", () => { watched = w.worker; }, watched === w.worker),
+      button("Take over", () => takeWorker(w.worker), w.driver !== null && w.driver !== undefined),
+      button("Hand back", () => call(`/api/workers/${w.worker}/hand-back`, undefined, $("worker-msg")), w.driver !== GRAFT.owner),
+    );
+    return tr;
+  }));
+  if (watched === null && remote.length) watched = remote[0].worker;
+  if (watched !== null && views && views.length) {
+    $("worker-cam").src = GRAFT.withToken(`/api/workers/${watched}/cameras/${views[0]}.png?t=${Date.now()}`);
+  }
+}
+
+async function takeWorker(worker) {
+  const out = await call(`/api/workers/${worker}/take-over`, {lease_s: LEASE_S}, $("worker-msg"));
+  if (out) {
+    drivenWorker = watched = worker;
+    if (typeof out.gripper === "number") gripper = out.gripper;
+  }
 }
 
 function cameraSocket() {
@@ -132,10 +178,14 @@ $("take").onclick = async () => {
 };
 setInterval(() => {
   if (status.driver === GRAFT.owner) GRAFT.api("/api/control/heartbeat", {method: "POST"}).catch(() => {});
+  if (drivenWorker !== null) GRAFT.api(`/api/workers/${drivenWorker}/heartbeat`, {method: "POST"}).catch(() => {});
 }, HEARTBEAT_MS);
 // Closing or leaving the tab while driving hands back at once (keepalive outlives the page; a beacon
 // cannot carry the owner and token headers). The lease covers the cases where this never runs.
 window.addEventListener("pagehide", () => {
+  if (drivenWorker !== null) {
+    fetch(`/api/workers/${drivenWorker}/hand-back`, {method: "POST", headers: GRAFT.headers(), keepalive: true}).catch(() => {});
+  }
   if (status.driver !== GRAFT.owner) return;
   fetch("/api/control/hand-back", {method: "POST", headers: GRAFT.headers(), keepalive: true}).catch(() => {});
 });
@@ -149,12 +199,18 @@ $("reset").onclick = () => call("/api/control/reset", undefined, driveMsg);
 document.addEventListener("keydown", (ev) => {
   if (ev.target.tagName === "INPUT" || ev.target.tagName === "SELECT") return;
   const key = ev.key.toLowerCase();
-  if (key === "o") { $("open").click(); return; }
-  if (key === "c") { $("close").click(); return; }
+  if (drivenWorker === null && key === "o") { $("open").click(); return; }
+  if (drivenWorker === null && key === "c") { $("close").click(); return; }
+  if (key === "o" || key === "c") {  // a remote worker: the gripper travels with each drive command
+    gripper = key === "o" ? 1.0 : -1.0;
+    call(`/api/workers/${drivenWorker}/action`, {action: [0, 0, 0, 0, 0, 0, gripper]}, driveMsg);
+    return;
+  }
   const dir = KEYS[key];
   if (!dir) return;
   const action = [dir[0] * STEP, dir[1] * STEP, dir[2] * STEP, 0, 0, 0, gripper];
-  call("/api/control/action", {action: action}, driveMsg);
+  const path = drivenWorker === null ? "/api/control/action" : `/api/workers/${drivenWorker}/action`;
+  call(path, {action: action}, driveMsg);
 });
 
 init().catch((err) => GRAFT.show(runMsg, err.message, true));

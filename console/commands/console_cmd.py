@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from console.commands.run_backbone import add_run_backbone_arguments, checked_run_backbone
+from console.commands.run_scale import add_scale_arguments, check_scale
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="one run setting for every run this console starts, as `graft train --set` (e.g. learner.lambda_q=0)",
     )
     add_run_backbone_arguments(parser)
+    add_scale_arguments(parser)
     parser.add_argument("--token", default=None, help="access token when serving other hosts (default: generated)")
     parser.add_argument("--start", action="store_true", help="start a run on the default task right away")
     parser.add_argument("--simulated-human", action="store_true", help="with --start: the scripted expert steps in")
@@ -46,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from console.server.settings import ServerSettings, is_loopback
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 
+    check_scale(args, "graft console")
     overrides = run_settings(args.overrides, args.set)
     prior_dir = args.prior_dir or str(DEFAULT_PRIOR_DIR)
     config = ManagerConfig(
@@ -56,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
         num_demos=args.num_demos,
         max_episode_steps=args.max_episode_steps,
         overrides=overrides,
+        backend=args.backend,
+        workers=args.workers,
+        ray_address=args.address,
     )
     settings = ServerSettings.for_host(args.host, args.port, args.viser_port, args.token)
     manager = RunManager(config)

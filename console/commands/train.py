@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from console.commands.run_backbone import add_run_backbone_arguments, checked_run_backbone
+from console.commands.run_scale import add_scale_arguments, check_scale
 from graft_core.config import METHODS
 from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 
@@ -45,12 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(the bench: 1; 0: every step at least a period after the last, as on a robot)",
     )
     add_run_backbone_arguments(parser)
-    scale = parser.add_argument_group("several env workers (Ray, an optional extra: pip install -e '.[ray]')")
-    scale.add_argument(
-        "--backend", choices=("local", "ray"), default="local", help="local: one env, its learner process"
-    )
-    scale.add_argument("--workers", type=int, default=1, help="env workers feeding the one learner (--backend ray)")
-    scale.add_argument("--address", default=None, help="a Ray cluster to join (default: a loopback node of this run)")
+    add_scale_arguments(parser)
     parser.add_argument(
         "--set",
         action="append",
@@ -130,10 +126,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"graft train: --catch-up-s must be 0 or more, got {args.catch_up_s}")
     if args.catch_up_s > 0 and args.realtime_hz is None:
         raise SystemExit("graft train: --catch-up-s paces a held loop; give --realtime-hz with it")
-    if args.workers < 1 or (args.workers > 1 and args.backend != "ray"):
-        raise SystemExit(f"graft train: --workers {args.workers} needs --backend ray (and at least 1 worker)")
-    if args.address is not None and args.backend != "ray":
-        raise SystemExit("graft train: --address joins a Ray cluster; give --backend ray with it")
+    check_scale(args, "graft train")
     if args.resume is not None:
         if args.backend == "ray":
             raise SystemExit("graft train: a Ray run goes on when the same command is given again, not by --resume")
@@ -184,10 +177,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _train_on_ray(args: argparse.Namespace, spec, run_dir: Path) -> int:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        raise SystemExit("graft train: --backend ray needs Ray: pip install -e '.[ray]'") from None
     from console.run.ray_backend import train_on_ray
 
     if args.budget_steps is None:

@@ -29,6 +29,7 @@ import numpy as np
 import sim
 from console.live.grounding_meter import GroundingMeter
 from console.live.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
+from console.live.ray_workers import RayWorkers, worker_summary
 from console.live.teleop import Teleop
 from console.run.factory import Run, RunSpec, build_run
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_frozen_success
@@ -62,6 +63,11 @@ class ManagerConfig:
     learner: str = "process"  # RunSpec.learner: "thread" keeps it in this process (tests that look inside)
     backbone_path: str = ""  # RunSpec.backbone_path: where the prior's pretrained backbone is ("": as it says)
     device: str = "cpu"  # RunSpec.device
+    # "ray": the learner and workers 1..N-1 in Ray actors (console.live.ray_workers), this console's own robot
+    # worker 0; "local": one worker, the learner as `learner` says.
+    backend: str = "local"
+    workers: int = 1
+    ray_address: str | None = None  # join this Ray cluster (None: a loopback node of this machine)
 
 
 @dataclass
@@ -88,6 +94,7 @@ class RunManager:
         self.live: LiveEnv | None = None
         self.teleop: Teleop | None = None
         self.grounding: GroundingMeter | None = None  # the live run's anchors on the task's regions
+        self.ray_workers: RayWorkers | None = None  # a Ray run's learner and remote workers
         self.name: str | None = None
         self.request: StartRequest | None = None
         self.started_at: float | None = None
@@ -105,7 +112,7 @@ class RunManager:
             if self.state in ("starting", "running", "paused", "stopping"):
                 raise RunError(f"run {self.name!r} is {self.state}; stop it before starting another")
             self.name, self.request, self.state, self.error = name, request, "starting", None
-            self.run = self.live = self.teleop = self.grounding = None
+            self.run = self.live = self.teleop = self.grounding = self.ray_workers = None
             self._stop_requested.clear()
             self._thread = threading.Thread(target=self._main, name="graft-episodes", daemon=True)
             self._thread.start()
@@ -135,6 +142,8 @@ class RunManager:
                 raise RunError(f"only a running run can pause (state {self.state})")
             self.live.pause()
             self.run.runtime.learner.pause()
+            if self.ray_workers is not None:
+                self.ray_workers.pause()
             self.state = "paused"
         self._notify("state")
         return self.status()
@@ -144,6 +153,8 @@ class RunManager:
             if self.state != "paused":
                 raise RunError(f"only a paused run can resume (state {self.state})")
             self.run.runtime.learner.resume()
+            if self.ray_workers is not None:
+                self.ray_workers.resume()
             self.live.resume()
             self.state = "running"
         self._notify("state")
@@ -187,6 +198,11 @@ class RunManager:
         finally:
             if self.live is not None:
                 self.live.close()
+            if self.ray_workers is not None:
+                try:
+                    self.ray_workers.stop()
+                except Exception:  # the run has ended; what its workers logged is on disk
+                    traceback.print_exc()
             self._notify("state")
 
     def _build(self, request: StartRequest) -> Run:
@@ -226,7 +242,26 @@ class RunManager:
         )
         # A name that was run before goes on from its learner checkpoint.
         budget_steps = int(request.budget_minutes * 60 * (cfg.realtime_hz or 10.0))
-        run = build_run(spec, run_dir, budget_steps, wrap_env=live_env, person=teleop)
+        if cfg.backend == "ray":
+            budget_s = request.budget_minutes * 60
+            workers = RayWorkers(
+                spec,
+                run_dir,
+                cfg.workers,
+                budget_steps,
+                budget_s,
+                cfg.realtime_hz,
+                cfg.max_episode_steps,
+                cfg.ray_address,
+            )
+            with self._lock:
+                self.ray_workers = workers  # stopped by _main whatever happens next
+            local_spec, local_dir = workers.local_spec(spec), workers.local_dir()
+            run = build_run(
+                local_spec, local_dir, budget_steps, wrap_env=live_env, person=teleop, learner=workers.local_link()
+            )
+        else:
+            run = build_run(spec, run_dir, budget_steps, wrap_env=live_env, person=teleop)
         live = made["live"]
         grounding = GroundingMeter(live, list(run.config.model.prefix.views))
         run.runtime.actor.chunk_listeners.append(grounding.observe)
@@ -319,6 +354,59 @@ class RunManager:
         teleop = self.teleop
         return {"owner": None if teleop is None else teleop.owner}
 
+    # ----- workers (a Ray run has several; worker 0 is this console's own robot) ----------------------------
+    def workers(self) -> list[dict]:
+        """Every worker's summary: episodes, rolling success, policy version, who drives it."""
+        with self._lock:
+            run, live, teleop, remote = self.run, self.live, self.teleop, self.ray_workers
+        if run is None or live is None:
+            return []
+        return [worker_summary(0, run, live, teleop), *([] if remote is None else remote.summaries())]
+
+    def worker_history(self, worker: int) -> list[dict]:
+        """A worker's finished episodes (the metrics rows the console plots)."""
+        if worker == 0:
+            self._live_run()
+            return self.history()
+        return self._remote_call(worker, "history", 0)
+
+    def worker_control(self, worker: int, verb: str, owner: str, value: Any = None) -> dict:
+        """Take over, drive, renew or hand back any worker: `verb` one of CONTROL_VERBS, `value` the lease
+        (take_over) or the action (command)."""
+        if worker == 0:
+            local = {"take_over": self.take_over, "hand_back": self.hand_back, "heartbeat": self.heartbeat}
+            if verb == "command":
+                return self.command(owner, np.asarray(value, dtype=np.float64))
+            return local[verb](owner, value) if verb == "take_over" else local[verb](owner)
+        answer = self._remote_call(worker, "control", verb, owner, value)
+        if "error" in answer:
+            raise RunError(answer["error"], int(answer["status"]))
+        if verb in ("take_over", "hand_back"):
+            self._notify("driver")
+        return answer
+
+    def worker_camera(self, worker: int, view: str) -> np.ndarray:
+        """A worker's latest camera image of `view` (H, W, 3) uint8."""
+        if worker == 0:
+            frame = self.frame
+            image = None if frame is None else frame.obs["images"].get(view)
+        else:
+            image = self._remote_call(worker, "camera", view)
+        if image is None:
+            raise RunError(f"worker {worker} has no {view!r} image (views: the run's status lists them)", 404)
+        return image
+
+    def _remote_call(self, worker: int, method: str, *args: Any) -> Any:
+        self._live_run()
+        remote = self.ray_workers
+        if remote is None or worker not in remote.remote:
+            count = 1 if remote is None else remote.count
+            raise RunError(f"no worker {worker}: this run has {count} (0 to {count - 1})", 404)
+        try:
+            return remote.call(worker, method, *args)
+        except ConnectionError as err:
+            raise RunError(str(err), 409) from err
+
     @staticmethod
     def _guard(fn: Any, *args: Any) -> None:
         try:
@@ -365,6 +453,8 @@ class RunManager:
             )
         if self.grounding is not None:
             status["grounding"] = self.grounding.figures()
+        if self.ray_workers is not None:
+            status["workers"] = self.workers()
         if live is not None:
             frame = live.frame
             status["episode_step"] = None if frame is None else frame.episode_step

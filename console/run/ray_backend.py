@@ -243,7 +243,8 @@ def train_on_ray(
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "ray.json").write_text(json.dumps({"spec": dataclasses.asdict(spec), "workers": workers}, indent=2))
     cfg = run_config_for(spec)
-    demonstrations(worker_spec(spec, run_dir, 0), run_dir, cfg.model.prefix.image_size, cfg.model.prefix.patch_size)
+    # Recorded under run_dir/demos unless the run names its own, where every worker then reads them.
+    demonstrations(spec, run_dir, cfg.model.prefix.image_size, cfg.model.prefix.patch_size)
     init_ray(address, num_cpus=None if address else max(os.cpu_count() or 1, workers + 1))
     try:
         learner = (

@@ -10,7 +10,16 @@ from fastapi.staticfiles import StaticFiles
 
 from console.live.camera_stream import CameraStream
 from console.live.run_manager import RunManager
-from console.server import errors, routes_control, routes_episodes, routes_masks, routes_rerun, routes_runs, streams
+from console.server import (
+    errors,
+    routes_control,
+    routes_episodes,
+    routes_masks,
+    routes_rerun,
+    routes_runs,
+    routes_workers,
+    streams,
+)
 from console.server.episodes import EpisodeCache
 from console.server.limits import BodySizeLimit
 from console.server.settings import ServerSettings
@@ -54,7 +63,7 @@ def create_app(manager: RunManager, settings: ServerSettings, with_viewer: bool 
 
     errors.install(app)  # every refusal with the body its route documents
 
-    for module in (routes_runs, routes_control, routes_episodes, routes_masks, routes_rerun, streams):
+    for module in (routes_runs, routes_control, routes_workers, routes_episodes, routes_masks, routes_rerun, streams):
         app.include_router(module.router)
 
     @app.get("/", include_in_schema=False)

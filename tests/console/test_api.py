@@ -496,3 +496,22 @@ def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live, console
     assert tokened.get(url).content == response_bytes
     assert tokened.get(url.split("?")[0]).status_code == 401
     assert tokened.get("/rerun/index.html").status_code == 200
+
+
+def test_a_local_run_is_one_worker_that_the_worker_routes_reach(live):
+    client, manager = live
+    listed = client.get("/api/workers").json()
+    assert [w["worker"] for w in listed] == [0] and listed[0]["episodes"] >= 1 and listed[0]["driver"] is None
+    assert "workers" not in manager.status()  # the status lists workers for a Ray run only
+    assert len(client.get("/api/workers/0/metrics").json()) == len(manager.history())
+    view = manager.status()["views"][0]
+    image = client.get(f"/api/workers/0/cameras/{view}.png")
+    assert image.status_code == 200 and image.content[:4] == b"\x89PNG"
+    assert client.post("/api/workers/1/take-over", headers=ALICE).status_code == 404
+    try:
+        assert client.post("/api/workers/0/take-over", json={"lease_s": 30}, headers=ALICE).json()["owner"] == "alice"
+        assert manager.driver()["owner"] == "alice"  # the same robot as /api/control
+        assert client.post("/api/workers/0/action", json={"action": [0] * 6 + [1]}, headers=BOB).status_code == 409
+    finally:
+        assert client.post("/api/workers/0/hand-back", headers=ALICE).status_code == 200
+    assert manager.driver()["owner"] is None
