@@ -210,6 +210,15 @@ class LearnerConfig:
 
 
 @dataclass(frozen=True)
+class ActorConfig:
+    # Not the paper (1: the policy's one sample): value-guided chunk selection, as V-GPS steers a generalist
+    # policy with a learned Q-function. At each replanning the actor samples this many chunks from one prefix
+    # pass and runs the one the run's critics value most, once the learner publishes them as ready (the Q
+    # gate open and the critic warm-up over); before that, one sample as the paper's actor.
+    candidates: int = 1
+
+
+@dataclass(frozen=True)
 class RunConfig:
     method: str = "graft"
     # The named set of learning settings the run was made with (graft_core/recipes.py): "paper" is the
@@ -220,6 +229,7 @@ class RunConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
     seed: int = 0
 
 

@@ -448,9 +448,16 @@ class Learner:
             if self.version < logged:
                 self.version_offset = logged - self.iteration + 1
 
+    @property
+    def critics_ready(self) -> bool:
+        """Whether the critics may rank chunks: the Q gate is open and the critic warm-up is over."""
+        return self.q_gate_open and self.iteration >= self.cfg.learner.critic_warmup
+
     def publish(self) -> None:
         critic = {k: v.detach().clone() for k, v in self.critic.state_dict().items()}
-        self.publisher.publish(self.policy.trainable_state_dict(), version=self.version, critic=critic)
+        self.publisher.publish(
+            self.policy.trainable_state_dict(), version=self.version, critic=critic, critics_ready=self.critics_ready
+        )
 
     def add_online_episode(self, record: EpisodeRecord) -> int:
         """A finished online episode into replay; the prefix outputs the actor shipped with it (if any) go into

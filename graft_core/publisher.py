@@ -14,6 +14,8 @@ class WeightSnapshot:
     state: dict[str, Tensor]  # detached copies; never mutated after publication
     # The critics' weights at the same iteration (the console shows their value of the chunk in use).
     critic: dict[str, Tensor] | None = None
+    # Whether the learner trusts those critics to rank chunks (its Q gate open, its critic warm-up over).
+    critics_ready: bool = False
 
 
 class WeightPublisher:
@@ -27,8 +29,14 @@ class WeightPublisher:
         self._lock = threading.Lock()
         self._latest: WeightSnapshot | None = None
 
-    def publish(self, state: dict[str, Tensor], version: int, critic: dict[str, Tensor] | None = None) -> None:
-        snapshot = WeightSnapshot(version=version, state=state, critic=critic)
+    def publish(
+        self,
+        state: dict[str, Tensor],
+        version: int,
+        critic: dict[str, Tensor] | None = None,
+        critics_ready: bool = False,
+    ) -> None:
+        snapshot = WeightSnapshot(version=version, state=state, critic=critic, critics_ready=critics_ready)
         with self._lock:
             self._latest = snapshot
 

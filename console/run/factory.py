@@ -264,7 +264,12 @@ def build_run(
     if learner is None:  # made before the actor takes `policy`: a thread's learner trains its own copy
         learner = make_learner_link(spec, run_dir, cfg, policy, episodes, logged_version, budget_steps)
     actor = ChunkActor(
-        policy, sim.TASKS[spec.task].execute_steps, seed=spec.seed, device=spec.device, value=chunk_value(cfg, policy)
+        policy,
+        sim.TASKS[spec.task].execute_steps,
+        seed=spec.seed,
+        device=spec.device,
+        value=chunk_value(cfg, policy),
+        candidates=cfg.actor.candidates,
     )
     person = person if person is not None else OverrideChannel()
     human = None

@@ -108,12 +108,13 @@ class ChunkValue:
     def __init__(self, critic: TwinCritic, critic_input: str, views: tuple[str, ...], state_norm: nn.Module) -> None:
         self.critic, self.critic_input, self.views, self.state_norm = critic.eval(), critic_input, views, state_norm
         self.loaded = False
+        self.ready = False  # the learner trusts these weights to rank chunks (WeightSnapshot.critics_ready)
 
-    def load(self, state: dict[str, Tensor]) -> None:
+    def load(self, state: dict[str, Tensor], ready: bool = False) -> None:
         """The critics' weights; a state of other names or shapes raises, leaving the critics as they were."""
         check_state_fits(self.critic.state_dict(), state, "critic weights")
         self.critic.load_state_dict(state)
-        self.loaded = True
+        self.loaded, self.ready = True, ready
 
     @torch.no_grad()
     def __call__(self, prefix: PrefixOutput, state: Tensor, actions: Tensor) -> Tensor | None:

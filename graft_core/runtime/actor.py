@@ -50,12 +50,16 @@ class ChunkActor:
         seed: int = 0,
         device: str = "cpu",
         value: ChunkValue | None = None,
+        candidates: int = 1,
     ) -> None:
-        """`value`: the run's critics, loaded from the learner's snapshots, to value each chunk sampled."""
+        """`value`: the run's critics, loaded from the learner's snapshots, to value each chunk sampled.
+        `candidates` > 1: value-guided selection (ActorConfig.candidates), once those critics are ready."""
         if not 1 <= execute_steps <= policy.cfg.expert.horizon:
             raise ValueError(f"execute_steps must be in [1, {policy.cfg.expert.horizon}], got {execute_steps}")
+        if candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {candidates}")
         self.policy = policy.eval()
-        self.execute_steps, self.device, self.value = execute_steps, device, value
+        self.execute_steps, self.device, self.value, self.candidates = execute_steps, device, value, candidates
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.queue: collections.deque[np.ndarray] = collections.deque()
         self.policy_version = 0
@@ -92,7 +96,7 @@ class ChunkActor:
         self.policy_version = snapshot.version
         if self.value is not None and snapshot.critic is not None:
             try:
-                self.value.load(snapshot.critic)
+                self.value.load(snapshot.critic, ready=snapshot.critics_ready)
             except (ValueError, RuntimeError) as err:  # the policy's weights stand; the chunks go unvalued
                 warnings.warn(f"critic weights of version {snapshot.version} refused: {err}", stacklevel=2)
         return True
@@ -165,6 +169,19 @@ class ChunkActor:
         return info
 
     def _sample(self, batch: ObsBatch, prefix: PrefixOutput) -> tuple[PolicyOutput, int]:
-        """Chunks for the one observation in `batch` (its prefix pass: `prefix`), and the row of them to run
-        (one sample: row 0)."""
-        return self.policy.act(prefix, batch.state, generator=self.generator, return_attention=True), 0
+        """Chunks for the one observation in `batch` (its prefix pass: `prefix`), and the row of them to run:
+        one sample (row 0) unless there are candidates to choose from and critics to choose with."""
+        n = self.candidates if self._can_rank() else 1
+        if n == 1:
+            return self.policy.act(prefix, batch.state, generator=self.generator, return_attention=True), 0
+        tiled = prefix.repeat_interleave(n)
+        state = batch.state.repeat_interleave(n, dim=0)  # (N, 8)
+        out = self.policy.act(tiled, state, generator=self.generator, return_attention=True)  # actions (N, H, A)
+        return out, int(self._rank(tiled, state, out.actions).argmax())
+
+    def _can_rank(self) -> bool:
+        return self.value is not None and self.value.ready
+
+    def _rank(self, prefix: PrefixOutput, state: Tensor, actions: Tensor) -> Tensor:
+        """The value (N,) by which candidate chunks (N, H, A) at one state are chosen."""
+        return self.value(prefix, state, actions)

@@ -281,8 +281,8 @@ class LearnerProcess:
     def _handle(self, event: tuple) -> None:
         kind = event[0]
         if kind == "weights":
-            _, version, state, sent_at, critic = event
-            self.publisher.publish(state, version, critic)
+            _, version, state, sent_at, critic, critics_ready = event
+            self.publisher.publish(state, version, critic, critics_ready)
             self.publish_ms.append((time.monotonic() - sent_at) * 1e3)
         elif kind == "stats":
             self._stats = event[1]
@@ -302,10 +302,10 @@ class _QueuePublisher:
     def __init__(self, events) -> None:
         self.events = events
 
-    def publish(self, state: dict, version: int, critic: dict | None = None) -> None:
+    def publish(self, state: dict, version: int, critic: dict | None = None, critics_ready: bool = False) -> None:
         sent_at = time.monotonic()  # CLOCK_MONOTONIC is one clock for every process of the machine
         critic = None if critic is None else shared_state(critic)
-        self.events.put(("weights", version, shared_state(state), sent_at, critic))
+        self.events.put(("weights", version, shared_state(state), sent_at, critic, critics_ready))
 
     def latest(self, newer_than: int = -1):
         return None
