@@ -87,7 +87,8 @@ function renderStatus(s) {
     ["learner steps/s", fmt(l.steps_per_s)], ["cache hit rate", fmt(l["cache/hit_rate"])],
     ["critics' ranking", "corr " + fmt(l["critic/rank_corr"]) + " · AUC " + fmt(l["critic/rank_auc"]) +
       (l["actor/q_gate_open"] === undefined ? "" : (l["actor/q_gate_open"] ? " · Q term on" : " · Q term held off"))],
-    ["critics' value", "this chunk " + fmt(s.chunk_value) + " · replay " + fmt(l["critic/q_mean"])],
+    ["critics' value", "this chunk " + fmt(s.chunk_value) + (s.chunk_candidates > 1 ? " (their best of " + s.chunk_candidates + ")" : "") +
+      " · replay " + fmt(l["critic/q_mean"])],
     ["attention on the task's objects", groundingText(s.grounding)],
     ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
   ];

@@ -445,6 +445,8 @@ class RunManager:
                 policy_version=runtime.actor.policy_version,
                 # The critics' value of the chunk in use (None until the actor holds their weights).
                 chunk_value=None if runtime.actor.last_chunk is None else runtime.actor.last_chunk.value,
+                # How many samples the critics chose it from (1: the policy's one sample; ActorConfig.candidates).
+                chunk_candidates=1 if runtime.actor.last_chunk is None else runtime.actor.last_chunk.candidates,
                 rolling=runtime.metrics.rolling(),
                 learner=learner,
                 replay={k.removeprefix("replay/"): int(v) for k, v in learner.items() if k.startswith("replay/")},

@@ -21,7 +21,7 @@ class StatusPanel:
             + (f" · episode {status.get('episode')} step {status.get('episode_step')}" if "episode" in status else "")
             + (f" · success {rolling.get('rolling_success', 0):.0%}" if rolling else "")
             + learner_line(status.get("learner"))
-            + critics_line(status.get("learner"), status.get("chunk_value"))
+            + critics_line(status.get("learner"), status.get("chunk_value"), status.get("chunk_candidates", 1))
             + grounding_line(status.get("grounding"))
             + (f"\n\n*{status['error']}*" if status.get("error") else "")
         )
@@ -42,12 +42,14 @@ def learner_line(learner: dict | None) -> str:
     return line + (f" · last: *{error[-1][:160]}*" if error and state != "running" else "")
 
 
-def critics_line(learner: dict | None, chunk_value: float | None = None) -> str:
-    """How far the critics are along: their value of the chunk in use and of replay's chunks, how they rank
-    held-out windows, and whether the actor follows them yet (the stable recipe's gate)."""
+def critics_line(learner: dict | None, chunk_value: float | None = None, candidates: int = 1) -> str:
+    """How far the critics are along: their value of the chunk in use (and, when they chose it, among how many
+    samples) and of replay's chunks, how they rank held-out windows, and whether the actor follows them yet
+    (the stable recipe's gate)."""
     if not learner or "critic/q_mean" not in learner:
         return ""
-    line = "\n\nCritics: " + ("" if chunk_value is None else f"this chunk Q {chunk_value:.2f} · ")
+    chosen = f" (their best of {candidates})" if candidates > 1 else ""
+    line = "\n\nCritics: " + ("" if chunk_value is None else f"this chunk Q {chunk_value:.2f}{chosen} · ")
     line += f"replay Q {learner['critic/q_mean']:.2f}"
     if "critic/rank_corr" in learner:
         line += f" · rank corr {learner['critic/rank_corr']:.2f} · AUC {learner.get('critic/rank_auc', 0.0):.2f}"

@@ -40,6 +40,7 @@ class ChunkInfo:
     attention_kind: str  # "anchors" or "action tokens (final layer)"
     latency_s: float
     value: float | None = None  # the critics' mean Q of this chunk (None until the actor holds their weights)
+    candidates: int = 1  # how many samples it was chosen from by that value (1: the policy's one sample)
 
 
 class ChunkActor:
@@ -163,7 +164,8 @@ class ChunkActor:
         kind = "anchors" if out.anchors is not None else "action tokens (final layer)"
         value = None if self.value is None else self.value(prefix, batch.state, out.actions[row : row + 1])
         value = None if value is None else float(value[0])
-        info = ChunkInfo(self.steps, chunk, attention, kind, time.perf_counter() - start, value)
+        latency = time.perf_counter() - start
+        info = ChunkInfo(self.steps, chunk, attention, kind, latency, value, candidates=int(out.actions.shape[0]))
         for listener in self.chunk_listeners:
             listener(info)
         return info

@@ -74,4 +74,6 @@ def test_the_console_status_carries_the_critics_value_of_the_chunk_in_use(live):
     value = wait_for(lambda: manager.status().get("chunk_value"), 60)  # once the actor holds published critics
     assert np.isfinite(value)
     line = critics_line({"critic/q_mean": 0.5}, value)
-    assert f"this chunk Q {value:.2f}" in line and "replay Q 0.50" in line
+    assert f"this chunk Q {value:.2f}" in line and "replay Q 0.50" in line and "best of" not in line
+    assert manager.status()["chunk_candidates"] == 1  # the paper's actor: one sample
+    assert f"this chunk Q {value:.2f} (their best of 8)" in critics_line({"critic/q_mean": 0.5}, value, 8)

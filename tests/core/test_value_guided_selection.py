@@ -67,6 +67,7 @@ def test_the_actor_runs_the_candidate_its_ready_critics_value_most():
     assert float(values.max() - values.min()) > 1e-4, "the critics must tell the candidates apart"
     np.testing.assert_allclose(actor.last_chunk.actions, chunks[best].numpy(), atol=1e-5)
     assert actor.last_chunk.value == pytest.approx(float(values[best]), abs=1e-5)
+    assert actor.last_chunk.candidates == CANDIDATES
 
 
 @pytest.mark.parametrize("why", ["critic warm-up", "gate shut"])
@@ -82,7 +83,7 @@ def test_until_the_critics_are_ready_the_actor_takes_one_sample_as_the_papers_do
     obs = _obs(learner)
     for _ in range(7):  # two replans
         np.testing.assert_array_equal(choosing.act(obs), plain.act(obs))
-    assert choosing.last_chunk.value is not None  # the chunk is still valued for the console
+    assert choosing.last_chunk.value is not None and choosing.last_chunk.candidates == 1  # valued, not chosen
 
 
 def test_critics_become_ready_when_the_gate_opens_after_the_warm_up():
