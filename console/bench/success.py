@@ -24,9 +24,9 @@ from pathlib import Path
 import sim
 from console.bench.cpu_clock import SittingClock
 from console.bench.standalone import standalone_updates_per_s
-from console.run.evaluation import evaluate
+from console.run.evaluation import EVAL_SEED, evaluate
 from console.run.factory import RunSpec, run_config_for
-from console.run.training import Budget, open_run, train, trained_policy
+from console.run.training import Budget, open_run, train, trained_actor, trained_policy
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_identity
 from graft_core.recipes import RECIPES
 from graft_core.runtime.metrics import ROLLING_EPISODES, read_metrics
@@ -264,7 +264,8 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
     policy, _, iteration = trained_policy(run_dir)
     learning = learning_rate(rows)
     alone = standalone_updates_per_s(run_dir, cfg.standalone_steps) if cfg.standalone_steps > 0 and learning else 0.0
-    result = evaluate(policy.eval(), task, cfg.eval_episodes)
+    # The policy as the run acted: with its critics choosing its chunks when the run did (actor.candidates).
+    result = evaluate(policy.eval(), task, cfg.eval_episodes, make_actor=trained_actor(run_dir, policy, EVAL_SEED))
     cell = {
         "task": task,
         "method": method,

@@ -103,10 +103,10 @@ def run(args: argparse.Namespace) -> int:
 def rerank_row(learner, task: str, candidates: int, episodes: int) -> dict:
     """Frozen evaluation of best-of-`candidates` under the trained critics, on `graft eval`'s seeds."""
     from console.bench.critic_rerank import RerankingActor
-    from console.run.evaluation import evaluate
+    from console.run.evaluation import EVAL_SEED, evaluate
 
     result = evaluate(
-        learner.policy, task, episodes, make_actor=lambda e: RerankingActor(learner, e, candidates, seed=1_000_000)
+        learner.policy, task, episodes, make_actor=lambda e: RerankingActor(learner, e, candidates, seed=EVAL_SEED)
     )
     return {"candidates": candidates, **evaluation_row(result, f"best of {candidates}")}
 

@@ -37,6 +37,9 @@ class EvalResult:
         return self.successes / max(self.episodes, 1)
 
 
+EVAL_SEED = 1_000_000  # the first evaluation seed: clear of training (0...) and demonstrations (10_000...)
+
+
 def attention_share(attention: np.ndarray, union: np.ndarray) -> float:
     """attention (N, P) rows of a view's attention, union (P,) in [0, 1] -> mean share inside the union."""
     weights = attention / np.clip(attention.sum(-1, keepdims=True), 1e-12, None)  # (N, P)
@@ -47,7 +50,7 @@ def evaluate(
     policy: GraftPolicy,
     task: str,
     episodes: int,
-    seed: int = 1_000_000,
+    seed: int = EVAL_SEED,
     progress=None,
     execute_steps: int | None = None,
     make_actor: Callable[[int], ChunkActor] | None = None,

@@ -12,14 +12,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from console.run.factory import LEARNER_CHECKPOINT, Run, RunSpec, build_run, check_prior, run_policy
+from console.run.factory import (
+    LEARNER_CHECKPOINT,
+    Run,
+    RunSpec,
+    build_run,
+    check_prior,
+    chunk_value,
+    run_config_for,
+    run_policy,
+)
 from graft_core.model.policy import GraftPolicy
+from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.metrics import read_metrics
 
 BUDGET_FILE = "budget.json"
@@ -45,6 +56,23 @@ def newest_logged_version(run_dir: Path) -> int:
     path = Path(run_dir) / "metrics.jsonl"
     rows = read_metrics(path) if path.exists() else []
     return max((int(r["policy_version"]) for r in rows), default=0)
+
+
+def trained_actor(run_dir: Path, policy: GraftPolicy, seed: int) -> Callable[[int], ChunkActor] | None:
+    """How the run's actor acts, for a frozen evaluation of `policy` (the run's `trained_policy`): None, the
+    plain ChunkActor, unless the run chooses its chunks by its critics (ActorConfig.candidates > 1); then a
+    maker of actors holding the checkpoint's critics, ready as the learner had them at that checkpoint."""
+    spec = RunSpec(**json.loads((Path(run_dir) / "run.json").read_text()))
+    cfg = run_config_for(spec, policy.cfg)
+    if cfg.actor.candidates == 1:
+        return None
+    state = torch.load(Path(run_dir) / LEARNER_CHECKPOINT, weights_only=False, map_location="cpu")
+    value = chunk_value(cfg, policy)
+    gate_open = bool(state.get("q_gate_open", cfg.learner.q_gate_period <= 0))
+    value.load(state["critic"], ready=gate_open and int(state["iteration"]) >= cfg.learner.critic_warmup)
+    return lambda execute_steps: ChunkActor(
+        policy, execute_steps, seed=seed, value=value, candidates=cfg.actor.candidates
+    )
 
 
 def trained_policy(run_dir: Path) -> tuple[GraftPolicy, RunSpec, int]:

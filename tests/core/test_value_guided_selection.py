@@ -103,3 +103,32 @@ def test_a_run_config_names_its_candidates_and_the_actor_refuses_none():
     assert run_config_for(RunSpec(overrides={"actor": {"candidates": 4}})).actor.candidates == 4
     with pytest.raises(ValueError, match="candidates must be >= 1"):
         _actor(_learner(), 0)
+
+
+@pytest.mark.parametrize("candidates", [1, 4])
+def test_a_runs_frozen_evaluation_acts_as_the_run_did(tmp_path, candidates):
+    import json
+
+    from console.run.factory import LEARNER_CHECKPOINT, RunSpec, run_config_for
+    from console.run.training import trained_actor
+    from graft_core.checkpoint import policy_from_prior
+    from tests.console.helpers import tiny_prior
+
+    prior = tiny_prior(tmp_path / "prior")
+    spec = RunSpec(prior_dir=str(prior), overrides={"actor": {"candidates": candidates}})
+    (tmp_path / "run.json").write_text(json.dumps(dataclasses.asdict(spec)))
+    policy = policy_from_prior(prior, spec.method)
+    cfg = run_config_for(spec, policy.cfg)
+    learner = Learner(policy, ReplayBuffers.from_run_config(cfg), cfg)
+    learner.iteration = 3
+    (tmp_path / LEARNER_CHECKPOINT).parent.mkdir(parents=True)
+    torch.save(learner.state_dict(), tmp_path / LEARNER_CHECKPOINT)
+
+    make_actor = trained_actor(tmp_path, policy, seed=11)
+    if candidates == 1:
+        assert make_actor is None  # the plain actor, as the paper evaluates
+        return
+    actor = make_actor(5)
+    assert actor.candidates == candidates and actor.value.ready and actor.policy is policy
+    for name, tensor in learner.critic.state_dict().items():
+        assert torch.equal(actor.value.critic.state_dict()[name], tensor), name
