@@ -6,24 +6,22 @@ policy's own samples usefully, best-of-N raises success over the plain policy (N
 
 from __future__ import annotations
 
+from torch import Tensor
+
 from graft_core.learner import Learner
-from graft_core.model.policy import PolicyOutput
 from graft_core.runtime.actor import ChunkActor
-from graft_core.types import ObsBatch, PrefixOutput
+from graft_core.types import PrefixOutput
 
 
 class RerankingActor(ChunkActor):
-    def __init__(self, learner: Learner, execute_steps: int, candidates: int, seed: int = 0) -> None:
-        if candidates < 1:
-            raise ValueError(f"candidates must be >= 1, got {candidates}")
-        super().__init__(learner.policy, execute_steps, seed=seed)
-        self.learner, self.candidates = learner, candidates
+    """The actor's value-guided selection (`ActorConfig.candidates`) with a learner's critics as they are."""
 
-    def _sample(self, batch: ObsBatch, prefix: PrefixOutput) -> tuple[PolicyOutput, int]:
-        """`candidates` chunks from one prefix pass; the row the critics value most."""
-        n = self.candidates
-        tiled = prefix.repeat_interleave(n)
-        state = batch.state.repeat_interleave(n, dim=0)  # (N, 8)
-        out = self.policy.act(tiled, state, generator=self.generator, return_attention=True)  # actions (N, H, A)
-        best = int(self.learner.q_value(tiled, state, out.actions).argmax()) if n > 1 else 0
-        return out, best
+    def __init__(self, learner: Learner, execute_steps: int, candidates: int, seed: int = 0) -> None:
+        super().__init__(learner.policy, execute_steps, seed=seed, candidates=candidates)
+        self.learner = learner
+
+    def _can_rank(self) -> bool:
+        return True
+
+    def _rank(self, prefix: PrefixOutput, state: Tensor, actions: Tensor) -> Tensor:
+        return self.learner.q_value(prefix, state, actions)
