@@ -455,6 +455,7 @@ def test_control_without_a_live_run(tmp_path):
         assert client.post("/api/run/stop").status_code == 409
 
 
+@pytest.mark.slow  # 4.9 s of the fast tier's minute
 def test_episode_converts_to_rerun_and_opens_in_the_bundled_viewer(live, console_root, tmp_path):
     from rerun.chunk import RrdReader
 

@@ -33,6 +33,7 @@ def test_bench_learner_times_every_row_on_a_paligemma_prefix(tmp_path, capsys):
     assert "targets" not in result  # the throughput targets are the embedded prefix's
 
 
+@pytest.mark.slow  # 5.7 s of the fast tier's minute
 def test_bench_actor_times_chunks_on_a_paligemma_prefix(tmp_path, capsys):
     out = tmp_path / "actor.json"
     assert (

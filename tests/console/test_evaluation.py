@@ -13,6 +13,7 @@ from graft_core.runtime.actor import ChunkActor
 from tests.tiny_config import tiny_run_config
 
 
+@pytest.mark.slow  # 5.4 s of the fast tier's minute
 def test_evaluate_replans_every_execute_steps(monkeypatch):
     made: list[ChunkActor] = []
 

@@ -154,6 +154,7 @@ def test_overall_pairs_tasks_by_seed_and_skips_seeds_missing_a_task(tmp_path):
     assert overall == "20 / 10"
 
 
+@pytest.mark.slow  # 3.8 s of the fast tier's minute
 def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path, capsys):
     cfg = _cfg(tmp_path, seeds=(0,))
     cell = {
