@@ -1,5 +1,5 @@
 """A console run on a loopback Ray node: two workers feed one learner, the console lists both workers' episodes,
-and a person takes over the remote one, drives it and hands it back."""
+a person takes over the remote one, drives it and hands it back, and the run goes on when it dies."""
 
 from __future__ import annotations
 
@@ -67,6 +67,14 @@ def test_a_ray_console_lists_every_workers_episodes_and_a_person_drives_a_remote
 
             assert client.post("/api/workers/1/hand-back", headers=ALICE).json()["owner"] is None
             wait_for(lambda: client.get("/api/workers").json()[1]["driver"] is None, 10, 0.2)
+
+            # The remote worker dies: it is listed so, a person's call to it is refused, worker 0 goes on.
+            episodes = manager.status()["episode"]
+            ray.kill(manager.ray_workers.actor(1))
+            wait_for(lambda: client.get("/api/workers").json()[1]["state"] == "died", 30, 0.2)
+            assert client.post("/api/workers/1/take-over", headers=ALICE).status_code == 409
+            wait_for(lambda: manager.status()["episode"] > episodes, 60, 0.2)
+            assert manager.state == "running"
         finally:
             manager.stop(wait=120)
     assert manager.state == "finished", manager.error
