@@ -80,6 +80,10 @@ class ExpertConfig:
     # Soft-argmax keypoints per view (a spatial softmax over each view's patch tokens) whose expected
     # positions are added to the state token: a direct readout of where things are (0: none).
     keypoints: int = 0
+    # The layers' form: "embedded" (RMSNorm, a plain GELU MLP, no positions in the suffix), or "gemma": pi0's
+    # action expert exactly (Gemma's (1 + w) RMSNorm, its gated MLP, rotary positions continuing after the
+    # prefix's tokens), so a pi0 checkpoint's expert weights load into it (`graft pretrain --expert-from-pi0`).
+    layer_style: Literal["embedded", "gemma"] = "embedded"
     # Steps ahead at which pretraining's lookahead objective predicts the TCP's planar position.
     lookahead_steps: tuple[int, ...] = (10, 20, 30)
     flow_steps: int = 10  # K Euler steps of the flow-matching head

@@ -297,7 +297,7 @@ def _resume(
     """Restore weights, optimizer and generator; returns the step and the loss it was saved at."""
     state, _, config = read_checkpoint(directory)
     saved = _with_defaults(config.get("meta", {}))
-    for key in ("pretrain", "model", "data", "init"):
+    for key in ("pretrain", "model", "data", "init", "expert_from"):
         if saved.get(key) != run_meta.get(key):
             raise CheckpointError(
                 directory,
@@ -332,12 +332,15 @@ def pretrain(
     meta: dict | None = None,
     progress: ProgressFn | None = None,
     init: str | Path | None = None,
+    expert_from: str | Path | None = None,
 ) -> PretrainResult:
     """Train a prior on demonstration `records` (resuming from out_dir's latest checkpoint) and write it
     to `<out_dir>/prior/` in float32. `meta` (command, data description) is stored with it; `progress`
     is called after every step with the step count and that step's losses. `init` names a prior folder
     to start from instead of fresh weights (per-task fine-tuning of a shared prior): its model config must
-    equal `model_cfg`, and its state statistics are kept, since its weights were trained on them."""
+    equal `model_cfg`, and its state statistics are kept, since its weights were trained on them.
+    `expert_from` names a pi0 checkpoint whose action expert starts both heads' experts (built in its form:
+    ExpertConfig.layer_style "gemma" at its widths); their input and output projections start fresh."""
     started = time.perf_counter()
     out_dir = Path(out_dir)
     if cfg.lambda_lookahead > 0 and model_cfg.expert.keypoints < 1:
@@ -355,11 +358,19 @@ def pretrain(
     }
     if init is not None:
         run_meta["init"] = {"dir": str(init), **prior_identity(init)}
+    if expert_from is not None:
+        run_meta["expert_from"] = str(expert_from)
     run_meta = json.loads(json.dumps(run_meta))  # as it reads back from the JSON on resume
 
     prior, optimizer, generator = fresh_prior(model_cfg, cfg, dataset)
     if init is not None:
         _load_init(prior, init, model_cfg)
+    if expert_from is not None:
+        from graft_core.model.pi0_weights import load_pi0_expert_into, read_pi0_expert_state
+
+        state = read_pi0_expert_state(expert_from)
+        for head in (prior.flow_head, prior.consistency_head):
+            load_pi0_expert_into(head.expert, state, source=str(expert_from))
     register_task_instructions(prior.prefix, [r.observations[0]["instruction"] for r in records if r.observations])
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)

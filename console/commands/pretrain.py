@@ -111,6 +111,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--backbone-path", default=None, help="local PaliGemma / pi0 folder (never downloaded)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the weights, batches and demo layouts")
     parser.add_argument(
+        "--expert-from-pi0",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="start both heads' action experts from this pi0 checkpoint's (PyTorch layout): they are built in "
+        "its form (Gemma layers) at its widths, overriding --expert-width and --expert-mlp-width",
+    )
+    parser.add_argument(
         "--init",
         type=Path,
         default=None,
@@ -198,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from graft_core.checkpoint import CheckpointError, read_config, save_prior
+    from graft_core.model.pi0_weights import Pi0WeightsError
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
@@ -215,6 +224,14 @@ def run(args: argparse.Namespace) -> int:
         fuse_context=args.fuse_context,
         keypoints=args.keypoints,
     )
+    if args.expert_from_pi0 is not None:
+        from graft_core.model.pi0_weights import pi0_expert_sizes, read_pi0_expert_state
+
+        try:
+            sizes = pi0_expert_sizes(read_pi0_expert_state(args.expert_from_pi0))
+        except (FileNotFoundError, Pi0WeightsError) as err:
+            raise SystemExit(f"graft pretrain: --expert-from-pi0: {err}") from None
+        expert = dataclasses.replace(expert, **sizes, layer_style="gemma")
     model_cfg = ModelConfig(expert=expert)
     if (args.backbone == "paligemma") != bool(args.backbone_path):
         raise SystemExit("graft pretrain: --backbone paligemma and --backbone-path DIR go together")
@@ -264,8 +281,17 @@ def run(args: argparse.Namespace) -> int:
         bar.set_postfix(figures)
 
     try:
-        result = pretrain(records, model_cfg, cfg, args.out, meta=meta, progress=progress, init=args.init)
-    except CheckpointError as err:
+        result = pretrain(
+            records,
+            model_cfg,
+            cfg,
+            args.out,
+            meta=meta,
+            progress=progress,
+            init=args.init,
+            expert_from=args.expert_from_pi0,
+        )
+    except (CheckpointError, Pi0WeightsError) as err:
         raise SystemExit(f"graft pretrain: {err}") from None
     bar.close()
     ran = result.steps - result.resumed_from

@@ -19,10 +19,12 @@ from torch import Tensor, nn
 from graft_core.config import ExpertConfig
 from graft_core.model.layers import (
     MLP,
+    GatedMLP,
     RMSNorm,
     attention,
     attention_probs,
     merge_heads,
+    rotary,
     sinusoidal_embedding,
     split_heads,
 )
@@ -37,19 +39,29 @@ class ExpertLayer(nn.Module):
         if cfg.num_heads % num_kv_heads:
             raise ValueError(f"expert heads ({cfg.num_heads}) must be a multiple of prefix kv heads ({num_kv_heads})")
         self.num_heads, self.num_kv_heads = cfg.num_heads, num_kv_heads
-        self.norm_attn = RMSNorm(cfg.width)
+        gemma = cfg.layer_style == "gemma"
+        self.norm_attn = RMSNorm(cfg.width, gemma=gemma)
         self.q = nn.Linear(cfg.width, cfg.num_heads * head_dim, bias=False)
         self.kv = nn.Linear(cfg.width, 2 * num_kv_heads * head_dim, bias=False)
         self.out = nn.Linear(cfg.num_heads * head_dim, cfg.width, bias=False)
-        self.norm_mlp = RMSNorm(cfg.width)
-        self.mlp = MLP(cfg.width, cfg.mlp_width)
+        self.norm_mlp = RMSNorm(cfg.width, gemma=gemma)
+        self.mlp = GatedMLP(cfg.width, cfg.mlp_width) if gemma else MLP(cfg.width, cfg.mlp_width)
 
     def forward(
-        self, x: Tensor, prefix_k: Tensor, prefix_v: Tensor, key_mask: Tensor, want_probs: bool = False
+        self,
+        x: Tensor,
+        prefix_k: Tensor,
+        prefix_v: Tensor,
+        key_mask: Tensor,
+        want_probs: bool = False,
+        positions: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
+        """`positions` (B, S): the suffix tokens' rotary positions (Gemma-style layers), None for none."""
         h = self.norm_attn(x)
         q = split_heads(self.q(h), self.num_heads)  # (B, nh, S, hd)
         ks, vs = (split_heads(t, self.num_kv_heads) for t in self.kv(h).chunk(2, dim=-1))  # (B, H_kv, S, hd)
+        if positions is not None:  # the prefix's keys carry Gemma's rotation of their own positions
+            q, ks = rotary(q, positions), rotary(ks, positions)
         k = torch.cat([prefix_k, ks], dim=2)  # (B, H_kv, T + S, hd)
         v = torch.cat([prefix_v, vs], dim=2)
         x = x + self.out(merge_heads(attention(q, k, v, key_mask)))
@@ -114,7 +126,7 @@ class ActionExpert(nn.Module):
         self.layers = nn.ModuleList(
             ExpertLayer(cfg, prefix.num_kv_heads, prefix.head_dim) for _ in range(prefix.num_layers)
         )
-        self.final_norm = RMSNorm(cfg.width)
+        self.final_norm = RMSNorm(cfg.width, gemma=cfg.layer_style == "gemma")
         self.action_out = nn.Linear(cfg.width, cfg.action_dim)
 
     def expert_state(self, state: Tensor) -> Tensor:
@@ -171,10 +183,14 @@ class ActionExpert(nn.Module):
         x = torch.cat(parts, dim=1)  # (B, S, d_e)
         suffix_mask = torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device)
         key_mask = torch.cat([prefix.pad_mask, suffix_mask], dim=1)  # (B, T + S)
+        positions = None
+        if cfg.layer_style == "gemma":  # as pi0: the suffix's positions continue after the prefix's valid tokens
+            positions = prefix.pad_mask.sum(1, keepdim=True) + torch.arange(x.shape[1], device=x.device)  # (B, S)
         probs = None
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x, probs = layer(x, prefix.keys[i], prefix.values[i], key_mask, want_probs=return_attention and i == last)
+            want = return_attention and i == last
+            x, probs = layer(x, prefix.keys[i], prefix.values[i], key_mask, want_probs=want, positions=positions)
         out = self.action_out(self.final_norm(x[:, -cfg.horizon :]))  # (B, H, A)
         if probs is None:
             return out, None

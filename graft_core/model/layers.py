@@ -10,12 +10,18 @@ from torch import Tensor, nn
 
 
 class RMSNorm(nn.Module):
-    def __init__(self, width: int, eps: float = 1e-6) -> None:
+    """RMS normalisation scaled by `weight`; `gemma`: scaled by (1 + weight) in float32, as Gemma's, whose
+    weights then load as they are."""
+
+    def __init__(self, width: int, eps: float = 1e-6, gemma: bool = False) -> None:
         super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(width))
+        self.eps, self.gemma = eps, gemma
+        self.weight = nn.Parameter(torch.zeros(width) if gemma else torch.ones(width))
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.gemma:
+            y = x.float() * torch.rsqrt(x.float().pow(2).mean(-1, keepdim=True) + self.eps)
+            return (y * (1.0 + self.weight.float())).type_as(x)
         return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
 
 
@@ -27,6 +33,30 @@ class MLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.down(F.gelu(self.up(x), approximate="tanh"))
+
+
+class GatedMLP(nn.Module):
+    """Gemma's MLP: down(gelu_tanh(gate(x)) * up(x)), no biases."""
+
+    def __init__(self, width: int, hidden: int) -> None:
+        super().__init__()
+        self.gate = nn.Linear(width, hidden, bias=False)
+        self.up = nn.Linear(width, hidden, bias=False)
+        self.down = nn.Linear(hidden, width, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.down(F.gelu(self.gate(x), approximate="tanh") * self.up(x))
+
+
+def rotary(x: Tensor, positions: Tensor, base: float = 10_000.0) -> Tensor:
+    """Rotary position embedding of x (B, heads, S, hd) at positions (B, S), in Gemma's (and Llama's)
+    half-split convention, so keys rotated here meet keys Gemma rotated for its own positions."""
+    half = x.shape[-1] // 2
+    inv_freq = 1.0 / base ** (torch.arange(half, device=x.device, dtype=torch.float32) / half)  # (hd/2,)
+    angles = positions.float()[:, None, :, None] * inv_freq  # (B, 1, S, hd/2)
+    cos, sin = torch.cat([angles, angles], -1).cos(), torch.cat([angles, angles], -1).sin()  # (B, 1, S, hd)
+    rotated = torch.cat([-x[..., half:], x[..., :half]], dim=-1)
+    return (x.float() * cos + rotated.float() * sin).type_as(x)
 
 
 def split_heads(x: Tensor, num_heads: int) -> Tensor:

@@ -9,8 +9,11 @@ Those checkpoints are safetensors files (one, or shards) whose keys hold
 (`vision_tower.*`, `multi_modal_projector.*`, `language_model.*`, `lm_head.*`) and matched against the
 installed transformers' own PaliGemma keys, so the mapping does not depend on its version.
 
-Only the prefix is mapped. pi0's action expert (a gated-MLP Gemma of width 1024 with rotary queries) does
-not have the shapes of this project's expert, so its weights are counted and left out.
+pi0's action expert (`paligemma_with_expert.gemma_expert.model.*`, a Gemma of width 1024: (1 + w)
+RMSNorms, a gated MLP, rotary positions) maps layer for layer into an expert built in its form
+(`ExpertConfig.layer_style = "gemma"` with its widths: `load_pi0_expert_into`); its input and output
+projections (state, noisy action, time and action-out, on pi0's 32 padded action dimensions) have no
+counterpart here and are left out.
 """
 
 from __future__ import annotations
@@ -168,6 +171,88 @@ def infer_paligemma_config(
         image_token_index=token,
         projection_dim=width,
     )
+
+
+# pi0's expert layer weight (after `gemma_expert.model.layers.i.`) -> this project's ExpertLayer weight;
+# k_proj and v_proj together make `kv.weight` (keys first).
+EXPERT_LAYER_KEYS = {
+    "input_layernorm.weight": "norm_attn.weight",
+    "self_attn.q_proj.weight": "q.weight",
+    "self_attn.o_proj.weight": "out.weight",
+    "post_attention_layernorm.weight": "norm_mlp.weight",
+    "mlp.gate_proj.weight": "mlp.gate.weight",
+    "mlp.up_proj.weight": "mlp.up.weight",
+    "mlp.down_proj.weight": "mlp.down.weight",
+}
+EXPERT_KV_KEYS = ("self_attn.k_proj.weight", "self_attn.v_proj.weight")
+
+
+def expert_canonical_key(key: str) -> str:
+    """Any port's spelling of a pi0 expert weight -> `layers.i.*`, `norm.weight`, ... (Gemma's own names)."""
+    return key.split(EXPERT_MARK, 1)[1].removeprefix("model.")
+
+
+def read_pi0_expert_state(folder: str | Path) -> dict[str, StoredWeight]:
+    """pi0's action expert weights under `expert_canonical_key` names, left in their files."""
+    state: dict[str, StoredWeight] = {}
+    for file in weight_files(folder):
+        with safe_open(str(file), framework="pt") as handle:
+            for key in handle.keys():
+                if EXPERT_MARK in key:
+                    shape = tuple(handle.get_slice(key).get_shape())
+                    state[expert_canonical_key(key)] = StoredWeight(file, key, shape)
+    if not state:
+        raise Pi0WeightsError(f"{folder}: no keys holding {EXPERT_MARK!r}: no pi0 action expert to map")
+    return state
+
+
+def pi0_expert_sizes(state: dict[str, Tensor | StoredWeight], head_dim: int = PI0_TEXT_HEAD_DIM) -> dict[str, int]:
+    """ExpertConfig's width, MLP width and query heads for pi0's expert (its layer count is the prefix's)."""
+    for key in ("layers.0.self_attn.q_proj.weight", "layers.0.mlp.gate_proj.weight"):
+        if key not in state:
+            raise Pi0WeightsError(f"cannot read the expert's sizes: weight {key!r} is missing")
+    q = tuple(state["layers.0.self_attn.q_proj.weight"].shape)  # (heads * hd, width)
+    mlp_width = tuple(state["layers.0.mlp.gate_proj.weight"].shape)[0]
+    return {"width": q[1], "mlp_width": mlp_width, "num_heads": q[0] // head_dim}
+
+
+def load_pi0_expert_into(
+    expert: nn.Module, state: dict[str, Tensor | StoredWeight], source: str = "pi0 weights"
+) -> int:
+    """Copy pi0's action expert weights into `expert` (its `layers` in Gemma form and `final_norm`); returns how
+    many of this project's weights were filled. Every layer weight and the final norm must be there with its
+    shape, else nothing is copied and the error names them; pi0's other expert weights are left out."""
+
+    def tensor(value: Tensor | StoredWeight) -> Tensor:
+        return value.load() if isinstance(value, StoredWeight) else value
+
+    own = {name: p for name, p in expert.named_parameters() if name.startswith(("layers.", "final_norm."))}
+    plan: dict[str, list[str]] = {"final_norm.weight": ["norm.weight"]}  # own weight <- pi0 weights (concatenated)
+    for i in range(len(expert.layers)):
+        plan.update({f"layers.{i}.{ours}": [f"layers.{i}.{theirs}"] for theirs, ours in EXPERT_LAYER_KEYS.items()})
+        plan[f"layers.{i}.kv.weight"] = [f"layers.{i}.{k}" for k in EXPERT_KV_KEYS]
+    problems = []
+    missing = sorted(k for keys in plan.values() for k in keys if k not in state)
+    if missing:
+        problems.append(f"{len(missing)} missing: {_first(missing)}")
+    mismatched = []
+    for ours, theirs in plan.items():
+        if ours not in own:
+            problems.append(f"this expert has no {ours!r} (build it with ExpertConfig.layer_style 'gemma')")
+            break
+        if all(k in state for k in theirs):
+            rows = sum(tuple(state[k].shape)[0] for k in theirs)
+            shape = (rows, *tuple(state[theirs[0]].shape)[1:])
+            if shape != tuple(own[ours].shape):
+                mismatched.append(f"{'+'.join(theirs)} {shape} (expected {tuple(own[ours].shape)})")
+    if mismatched:
+        problems.append(f"{len(mismatched)} with mismatched shapes: {_first(mismatched)}")
+    if problems:
+        raise Pi0WeightsError(f"{source}: pi0's action expert does not fit this expert; " + "; ".join(problems))
+    with torch.no_grad():
+        for ours, theirs in plan.items():
+            own[ours].copy_(torch.cat([tensor(state[k]) for k in theirs]))
+    return len(plan)
 
 
 def _first(names: list[str]) -> str:

@@ -254,3 +254,38 @@ def test_fine_tuning_starts_from_the_given_prior_and_keeps_its_state_statistics(
     wider = dataclasses.replace(model_cfg, expert=dataclasses.replace(model_cfg.expert, keypoints=2))
     with pytest.raises(CheckpointError, match="model config differs"):
         pretrain(other, wider, _cfg(steps=1), tmp_path / "wide", init=base.prior_dir)
+
+
+def test_pretraining_can_start_both_experts_from_a_pi0_checkpoints_expert(model_cfg, tmp_path):
+    from safetensors.torch import save_file
+
+    from graft_core.checkpoint import PriorModel
+    from graft_core.model.pi0_weights import EXPERT_KV_KEYS, EXPERT_LAYER_KEYS, EXPERT_MARK
+
+    gemma_cfg = dataclasses.replace(model_cfg, expert=dataclasses.replace(model_cfg.expert, layer_style="gemma"))
+    torch.manual_seed(3)
+    source = PriorModel(gemma_cfg).flow_head.expert  # shapes of a pi0 expert for this tiny model
+    pi0, root = {}, f"model.{EXPERT_MARK}model."
+    for i, layer in enumerate(source.layers):
+        own = {k: torch.randn_like(v) for k, v in layer.state_dict().items()}
+        pi0.update({f"{root}layers.{i}.{theirs}": own[ours] for theirs, ours in EXPERT_LAYER_KEYS.items()})
+        keys, values = own["kv.weight"].chunk(2)
+        pi0.update(
+            {f"{root}layers.{i}.{name}": t.contiguous() for name, t in zip(EXPERT_KV_KEYS, (keys, values), strict=True)}
+        )
+    pi0[f"{root}norm.weight"] = torch.randn(model_cfg.expert.width)
+    (tmp_path / "pi0").mkdir()
+    save_file(pi0, str(tmp_path / "pi0" / "model.safetensors"))
+
+    result = pretrain(
+        _records(model_cfg),
+        gemma_cfg,
+        _cfg(steps=1, lr=0.0, checkpoint_every=100),
+        tmp_path / "a",
+        expert_from=tmp_path / "pi0",
+    )
+    for head in (result.prior.flow_head, result.prior.consistency_head):
+        assert torch.equal(head.expert.layers[1].mlp.gate.weight, pi0[f"{root}layers.1.mlp.gate_proj.weight"])
+        assert torch.equal(head.expert.final_norm.weight, pi0[f"{root}norm.weight"])
+    with pytest.raises(ValueError, match="layer_style 'gemma'"):  # the plain expert has no gate to fill
+        pretrain(_records(model_cfg), model_cfg, _cfg(steps=1), tmp_path / "b", expert_from=tmp_path / "pi0")
