@@ -117,3 +117,21 @@ def test_a_run_records_its_recipe_and_keeps_the_recipes_critics_on_the_priors_mo
     assert parse_overrides(["model.critic.num_critics=4"]) == {"model": {"critic": {"num_critics": 4}}}
     tweaked = run_config_for(RunSpec(recipe="stable", overrides={"model": {"critic": {"num_critics": 4}}}), prior_model)
     assert tweaked.model.critic.num_critics == 4 and tweaked.model.critic.target_subset == 2
+
+
+@pytest.mark.parametrize("command", ["train", "console"])
+def test_several_workers_need_the_ray_backend_on_train_and_console(command):
+    import argparse
+
+    from console.commands.run_scale import add_scale_arguments, check_scale
+
+    parser = argparse.ArgumentParser()
+    add_scale_arguments(parser)
+    with pytest.raises(SystemExit, match=f"graft {command}: --workers 2 needs --backend ray"):
+        check_scale(parser.parse_args(["--workers", "2"]), f"graft {command}")
+    with pytest.raises(SystemExit, match="--address joins a Ray cluster"):
+        check_scale(parser.parse_args(["--address", "10.0.0.1:6379"]), f"graft {command}")
+    with pytest.raises(SystemExit, match="at least 1 worker"):
+        check_scale(parser.parse_args(["--backend", "ray", "--workers", "0"]), f"graft {command}")
+    pytest.importorskip("ray")
+    check_scale(parser.parse_args(["--backend", "ray", "--workers", "3"]), f"graft {command}")
