@@ -62,6 +62,7 @@ def test_a_bad_backbone_choice_is_refused_by_name(argv, message):
             main(["bench", command, *argv])
 
 
+@pytest.mark.slow  # 1.9 s of the fast tier's minute
 def test_pi0_presets_have_pi0s_shapes():
     """pi0: SigLIP So400m/14 at 224 px and Gemma 2B (2.9 B parameters, on the meta device: no memory);
     pi0-slim: the same widths and heads at a ninth of the depth, with pi0's action expert widths."""

@@ -331,6 +331,7 @@ def test_a_cell_from_an_earlier_version_of_its_task_is_refused(tmp_path):
         run_cell(cfg, "centrifuge_tube_load", "rl-cp", 0, progress=False)
 
 
+@pytest.mark.slow  # 1.3 s of the fast tier's minute
 def test_the_quick_bench_writes_elsewhere_than_the_committed_table(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["bench", "success", "--quick", "--report-only"]) == 0

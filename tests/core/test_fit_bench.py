@@ -22,6 +22,7 @@ from graft_core.synthetic import synthetic_episode
 from tests.tiny_config import tiny_run_config
 
 
+@pytest.mark.slow  # 2.1 s of the fast tier's minute
 def test_every_variant_is_scored_at_each_evaluation_step():
     model_cfg = tiny_run_config("graft").model
     rng = np.random.default_rng(0)

@@ -75,6 +75,7 @@ class _Interrupt(Exception):
     pass
 
 
+@pytest.mark.slow  # 1.6 s of the fast tier's minute
 def test_interrupted_run_resumes_to_the_same_weights(model_cfg, tmp_path):
     records = _records(model_cfg)
     straight = pretrain(records, model_cfg, _cfg(), tmp_path / "straight")
