@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from graft_core import losses
-from graft_core.config import RunConfig
+from graft_core.config import LearnerConfig, RunConfig
 from graft_core.model.critics import critic_obs, make_critics, make_target, polyak_update
 from graft_core.model.policy import GraftPolicy
 from graft_core.prefix_cache import PrefixKVCache
@@ -113,6 +113,17 @@ def make_prefix_source(
     # Misses are computed at the precision the cache keeps them in.
     fresh = FreshPrefix(policy, buffers.frames, device, bf16=cfg.cache.storage_dtype == "bfloat16")
     return CachedPrefix(fresh, PrefixKVCache.from_config(cfg.cache))
+
+
+def saved_gate_open(state: dict, lcfg: LearnerConfig) -> bool:
+    """Whether the Q gate was open in a learner checkpoint (`Learner.state_dict`); checkpoints from before the
+    gate were made without one, which is open exactly when no gate is configured."""
+    return bool(state.get("q_gate_open", lcfg.q_gate_period <= 0))
+
+
+def critics_ready_at(gate_open: bool, iteration: int, lcfg: LearnerConfig) -> bool:
+    """Whether critics may rank chunks (value-guided selection): the Q gate open and the critic warm-up over."""
+    return gate_open and iteration >= lcfg.critic_warmup
 
 
 class Learner:
@@ -451,7 +462,7 @@ class Learner:
     @property
     def critics_ready(self) -> bool:
         """Whether the critics may rank chunks: the Q gate is open and the critic warm-up is over."""
-        return self.q_gate_open and self.iteration >= self.cfg.learner.critic_warmup
+        return critics_ready_at(self.q_gate_open, self.iteration, self.cfg.learner)
 
     def publish(self) -> None:
         critic = {k: v.detach().clone() for k, v in self.critic.state_dict().items()}
@@ -513,4 +524,4 @@ class Learner:
         self.version_offset = int(state.get("version_offset", 0))  # 0 in checkpoints from before it
         if "target_pick_rng" in state:  # checkpoints from before the random target subset
             self.target_pick.set_state(state["target_pick_rng"])
-        self.q_gate_open = bool(state.get("q_gate_open", self.cfg.learner.q_gate_period <= 0))
+        self.q_gate_open = saved_gate_open(state, self.cfg.learner)

@@ -29,6 +29,7 @@ from console.run.factory import (
     run_config_for,
     run_policy,
 )
+from graft_core.learner import critics_ready_at, saved_gate_open
 from graft_core.model.policy import GraftPolicy
 from graft_core.runtime.actor import ChunkActor
 from graft_core.runtime.metrics import read_metrics
@@ -68,8 +69,8 @@ def trained_actor(run_dir: Path, policy: GraftPolicy, seed: int) -> Callable[[in
         return None
     state = torch.load(Path(run_dir) / LEARNER_CHECKPOINT, weights_only=False, map_location="cpu")
     value = chunk_value(cfg, policy)
-    gate_open = bool(state.get("q_gate_open", cfg.learner.q_gate_period <= 0))
-    value.load(state["critic"], ready=gate_open and int(state["iteration"]) >= cfg.learner.critic_warmup)
+    ready = critics_ready_at(saved_gate_open(state, cfg.learner), int(state["iteration"]), cfg.learner)
+    value.load(state["critic"], ready=ready)
     return lambda execute_steps: ChunkActor(
         policy, execute_steps, seed=seed, value=value, candidates=cfg.actor.candidates
     )

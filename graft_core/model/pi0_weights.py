@@ -223,40 +223,50 @@ def load_pi0_expert_into(
     many of this project's weights were filled. Every layer weight and the final norm must be there with its
     shape, else nothing is copied and the error names them; pi0's other expert weights are left out."""
 
-    def tensor(value: Tensor | StoredWeight) -> Tensor:
-        return value.load() if isinstance(value, StoredWeight) else value
-
     own = {name: p for name, p in expert.named_parameters() if name.startswith(("layers.", "final_norm."))}
     plan: dict[str, list[str]] = {"final_norm.weight": ["norm.weight"]}  # own weight <- pi0 weights (concatenated)
     for i in range(len(expert.layers)):
         plan.update({f"layers.{i}.{ours}": [f"layers.{i}.{theirs}"] for theirs, ours in EXPERT_LAYER_KEYS.items()})
         plan[f"layers.{i}.kv.weight"] = [f"layers.{i}.{k}" for k in EXPERT_KV_KEYS]
-    problems = []
+    absent = [ours for ours in plan if ours not in own]
+    if absent:
+        raise Pi0WeightsError(
+            f"{source}: this expert has no {absent[0]!r} (build it with ExpertConfig.layer_style 'gemma')"
+        )
     missing = sorted(k for keys in plan.values() for k in keys if k not in state)
-    if missing:
-        problems.append(f"{len(missing)} missing: {_first(missing)}")
     mismatched = []
     for ours, theirs in plan.items():
-        if ours not in own:
-            problems.append(f"this expert has no {ours!r} (build it with ExpertConfig.layer_style 'gemma')")
-            break
         if all(k in state for k in theirs):
             rows = sum(tuple(state[k].shape)[0] for k in theirs)
             shape = (rows, *tuple(state[theirs[0]].shape)[1:])
             if shape != tuple(own[ours].shape):
                 mismatched.append(f"{'+'.join(theirs)} {shape} (expected {tuple(own[ours].shape)})")
-    if mismatched:
-        problems.append(f"{len(mismatched)} with mismatched shapes: {_first(mismatched)}")
-    if problems:
-        raise Pi0WeightsError(f"{source}: pi0's action expert does not fit this expert; " + "; ".join(problems))
+    _refuse_unfit(f"{source}: pi0's action expert does not fit this expert", missing, mismatched)
     with torch.no_grad():
         for ours, theirs in plan.items():
-            own[ours].copy_(torch.cat([tensor(state[k]) for k in theirs]))
+            own[ours].copy_(torch.cat([_tensor(state[k]) for k in theirs]))
     return len(plan)
+
+
+def _tensor(value: Tensor | StoredWeight) -> Tensor:
+    return value.load() if isinstance(value, StoredWeight) else value
 
 
 def _first(names: list[str]) -> str:
     return ", ".join(names[:_SHOWN]) + (", ..." if len(names) > _SHOWN else "")
+
+
+def _refuse_unfit(what: str, missing: list[str], mismatched: list[str], unexpected: list[str] = ()) -> None:
+    """Raise Pi0WeightsError naming the missing, mis-shaped and unexpected keys (the first few, with counts)."""
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing: {_first(missing)}")
+    if mismatched:
+        problems.append(f"{len(mismatched)} with mismatched shapes: {_first(mismatched)}")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected: {_first(unexpected)}")
+    if problems:
+        raise Pi0WeightsError(f"{what}; " + "; ".join(problems))
 
 
 def load_pi0_prefix_into(model: nn.Module, state: dict[str, Tensor | StoredWeight], source: str = "pi0 weights") -> int:
@@ -281,17 +291,8 @@ def load_pi0_prefix_into(model: nn.Module, state: dict[str, Tensor | StoredWeigh
         for key in sorted(set(state) & set(wanted))
         if tuple(state[key].shape) != tuple(own[by_canonical[key]].shape)
     ]
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing: {_first(missing)}")
-    if mismatched:
-        problems.append(f"{len(mismatched)} with mismatched shapes: {_first(mismatched)}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected: {_first(unexpected)}")
-    if problems:
-        raise Pi0WeightsError(f"{source}: the PaliGemma weights do not fit the backbone; " + "; ".join(problems))
+    _refuse_unfit(f"{source}: the PaliGemma weights do not fit the backbone", missing, mismatched, unexpected)
     with torch.no_grad():
         for key in wanted:  # in place, one at a time: the model's memory and one weight's at most
-            value = state[key]
-            own[by_canonical[key]].copy_(value.load() if isinstance(value, StoredWeight) else value)
+            own[by_canonical[key]].copy_(_tensor(state[key]))
     return len(wanted)
