@@ -28,6 +28,7 @@ from console.bench.backbone import BackboneChoice
 from graft_core.config import RunConfig, method_config
 from graft_core.learner import Learner
 from graft_core.prefix_source import FreshPrefix, ResidentPrefix
+from graft_core.recipes import apply_recipe
 from graft_core.replay.buffer import ReplayBuffers
 from graft_core.synthetic import synthetic_episode
 
@@ -86,7 +87,8 @@ def build_buffers(cfg: RunConfig, seed: int = 0, shape: ReplayShape | None = Non
         length = min(per_episode, left)
         buffers.add_online_episode(synthetic_episode(f"online{i}", length, prefix_cfg, rng))
         left, i = left - length, i + 1
-    assert buffers.num_online == shape.online_windows, buffers.num_online
+    held_out = len(buffers.heldout)  # a recipe that holds episodes out (`replay.holdout_every`) keeps them apart
+    assert buffers.num_online + held_out == shape.online_windows, (buffers.num_online, held_out)
     return buffers
 
 
@@ -98,8 +100,11 @@ def run_config(
     seed: int = 0,
     backbone: BackboneChoice = EMBEDDED,
     replay: ReplayShape = PAPER_REPLAY,
+    recipe: str = "paper",
 ) -> BenchRow:
-    base = method_config(method)
+    # A recipe's whole iteration is timed: its critic warm-up is left out, so every timed step updates the actor.
+    base = apply_recipe(method_config(method), recipe)
+    base = dataclasses.replace(base, learner=dataclasses.replace(base.learner, critic_warmup=0))
     policy, model_cfg = backbone.policy(base.model, seed)
     cfg = dataclasses.replace(
         base,
@@ -156,13 +161,14 @@ def run_learner_benchmark(
     on_row=None,
     backbone: BackboneChoice = EMBEDDED,
     replay: ReplayShape = PAPER_REPLAY,
+    recipe: str = "paper",
 ) -> dict:
-    """All six configurations; `on_row(BenchRow)` is called as each one finishes."""
+    """All six configurations under `recipe`; `on_row(BenchRow)` is called as each one finishes."""
     torch.set_num_threads(threads)
     rows = []
     for method in ("rl-fm", "rl-cp"):
         for cache in ("off", "on", "resident"):
-            rows.append(run_config(method, cache, steps, batch_size, seed, backbone, replay))
+            rows.append(run_config(method, cache, steps, batch_size, seed, backbone, replay, recipe))
             if on_row is not None:
                 on_row(rows[-1])
     by = {(r.method, r.cache): r for r in rows}
@@ -182,6 +188,7 @@ def run_learner_benchmark(
         "steps": steps,
         "batch_size": batch_size,
         "threads": threads,
+        "recipe": recipe,
         "backbone": backbone.label,
         "device": backbone.device,
         "replay": dataclasses.asdict(replay),
@@ -207,7 +214,8 @@ def format_learner_table(result: dict) -> str:
     replay = result.get("replay", {"demos": DEMOS})
     lines = [
         f"Learner throughput ({result.get('backbone', 'embedded')} prefix on {result.get('device', 'cpu')}): "
-        f"batch {result['batch_size']}, {result['steps']} steps, {result['threads']} threads, "
+        f"recipe {result.get('recipe', 'paper')}, batch {result['batch_size']}, {result['steps']} steps, "
+        f"{result['threads']} threads, "
         f"{result['online_windows']} online windows + {replay['demos']} demonstrations; "
         "total = warm-up + steady steps",
         f"{'Policy formulation':<20}{'Prefix KV cache':<17}{'warm-up':>8}{'Total learner (s)':>18}"

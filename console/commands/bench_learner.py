@@ -7,6 +7,7 @@ from pathlib import Path
 
 from console.bench.backbone import add_backbone_arguments, backbone_choice
 from console.commands.bench import write_figures
+from graft_core.recipes import RECIPES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -14,6 +15,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=64, help="windows per learner batch (half online, half demo)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads for the learner")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--recipe",
+        choices=RECIPES,
+        default="paper",
+        help="the learner's settings: the paper's (Table 2's) or a named recipe's, its critic warm-up left out",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     add_backbone_arguments(parser)
     replay = parser.add_argument_group("the synthetic replay (default: the paper's 946 windows and 10 demonstrations)")
@@ -37,7 +44,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"  done: {row.method} cache {row.cache}: {row.steady_steps_per_s:.3f} steady steps/s", flush=True)
 
     result = run_learner_benchmark(
-        args.steps, args.batch_size, args.threads, args.seed, on_row, backbone=backbone, replay=replay
+        args.steps,
+        args.batch_size,
+        args.threads,
+        args.seed,
+        on_row,
+        backbone=backbone,
+        replay=replay,
+        recipe=args.recipe,
     )
     print(format_learner_table(result))
     write_figures(args.out, result)

@@ -65,7 +65,8 @@ class ViewAnchors(nn.Module):
             q = F.normalize(self.q(e), dim=-1)  # (B, N, d)
             k = F.normalize(self.k(x), dim=-1)  # (B, P, d)
             attn = torch.softmax(q @ k.transpose(1, 2) / cfg.tau_a, dim=-1)  # (B, N, P) A^v
-            z = self.o(attn @ self.v(x)) + self.view_bias[vi]  # (B, N, d) z_i^v
+            # attn (x W_v^T) computed as (attn x) W_v^T: the same product, on N anchors instead of P patches.
+            z = self.o(self.v(attn @ x)) + self.view_bias[vi]  # (B, N, d) z_i^v
             ctx_rep = context[:, None, :].expand_as(z)  # (B, N, d)
             logits = self.reweight(torch.cat([z, ctx_rep], dim=-1)).squeeze(-1)  # (B, N)
             g = torch.softmax(logits / cfg.temperature_g, dim=-1)  # (B, N) g_i^v

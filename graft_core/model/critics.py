@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from graft_core.config import CriticConfig, RunConfig
@@ -58,11 +59,24 @@ class TwinCritic(nn.Module):
     def forward(self, obs: Tensor, state: Tensor, actions: Tensor) -> Tensor:
         """obs (B, d) pooled context or (B, V, P, d) view tokens, state (B, 8), actions (B, H, A) -> Q (C, B)."""
         chunk = actions.flatten(1)  # (B, H*A)
-        q = []
-        for reader, net in zip(self.readers, self.nets, strict=True):
-            features = reader(obs).flatten(1)  # (B, d) or (B, V*P*token_width)
-            q.append(net(torch.cat([features, state, chunk], dim=-1)).squeeze(-1))
+        features = self._features(obs)
+        q = [
+            net(torch.cat([feats, state, chunk], dim=-1)).squeeze(-1)
+            for feats, net in zip(features, self.nets, strict=True)
+        ]
         return torch.stack(q)  # (C, B)
+
+    def _features(self, obs: Tensor) -> list[Tensor]:
+        """Each critic's observation features: the context (B, d) itself, or its reader's projection of every
+        token flattened (B, V*P*token_width). The C readers run as one matrix product (one pass over the
+        tokens instead of C), which equals each reader applied on its own."""
+        if not self.reads_tokens:
+            return [obs] * len(self.nets)
+        weight = torch.cat([reader.weight for reader in self.readers])  # (C * tw, d)
+        bias = torch.cat([reader.bias for reader in self.readers])
+        projected = F.linear(obs, weight, bias)  # (B, V, P, C * tw)
+        per_critic = projected.unflatten(-1, (len(self.readers), -1))  # (B, V, P, C, tw)
+        return [per_critic[..., c, :].flatten(1) for c in range(len(self.readers))]
 
 
 def make_target(critic: TwinCritic) -> TwinCritic:

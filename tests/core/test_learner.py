@@ -231,12 +231,13 @@ def test_critic_action_noise_jitters_every_chunk_the_critics_read():
     jitter = noisy._critic_actions(actions) - actions
     assert 0.09 < float(jitter.std()) < 0.11 and abs(float(jitter.mean())) < 0.01
     assert not torch.equal(noisy._critic_actions(actions), noisy._critic_actions(actions))  # fresh each call
-    # Every chunk a critic reads goes through it: a' and the data's chunk in each critic update, pi(s) in the actor's.
+    # Every chunk a critic reads goes through it: a' once for the batch's targets, the data's chunk in each critic
+    # update, pi(s) in the actor's.
     calls = []
     jitter_fn = noisy._critic_actions
     noisy._critic_actions = lambda a: calls.append(a.shape) or jitter_fn(a)
     assert np.isfinite(list(noisy.step().metrics.values())).all()
-    assert len(calls) == 2 * cfg.learner.critic_updates + cfg.learner.actor_updates
+    assert len(calls) == 1 + cfg.learner.critic_updates + cfg.learner.actor_updates
     # The jitter has its own stream: after one iteration each, the head's noise is where it is without jitter.
     clean.step()
     assert torch.equal(noisy.noise.get_state(), clean.noise.get_state())

@@ -207,8 +207,9 @@ def test_the_next_state_value_is_the_min_of_the_target_critics_at_s_prime(monkey
 
     [(_, batch)] = sampled.calls
     assert_batch_matches(batch, expected)
-    # Each critic update reads the target critics once, then the online critics at (s, a).
-    assert [s == "online" for s in seen] == [False, True] * cfg.learner.critic_updates
+    # The target critics are read once for the batch (neither they nor the policy change between its critic
+    # updates); then each critic update reads the online critics at (s, a).
+    assert [s == "online" for s in seen] == [False] + [True] * cfg.learner.critic_updates
     obs, state, actions = seen[0]
     with torch.no_grad():
         prefix_next = learner.prefix_source.get(batch.next_obs_keys)

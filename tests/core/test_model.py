@@ -109,6 +109,20 @@ def test_a_token_reading_critic_sees_where_things_are():
         TwinCritic(cfg.model.critic, 64, 8, 10, 7, num_tokens=32)
 
 
+def test_a_token_reading_critics_readers_run_together_as_each_would_alone():
+    cfg = tiny_run_config("graft")
+    torch.manual_seed(0)
+    critic = TwinCritic(cfg.model.critic, 64, 8, 10, 7, num_tokens=2 * 16, token_width=4)
+    tokens, state, chunk = torch.randn(3, 2, 16, 64), torch.randn(3, 8), torch.rand(3, 10, 7)
+    alone = torch.stack(
+        [
+            net(torch.cat([reader(tokens).flatten(1), state, chunk.flatten(1)], dim=-1)).squeeze(-1)
+            for reader, net in zip(critic.readers, critic.nets, strict=True)
+        ]
+    )  # (C, B)
+    torch.testing.assert_close(critic(tokens, state, chunk), alone, atol=1e-6, rtol=1e-5)
+
+
 def test_trainable_weights_round_trip_and_reject_mismatch():
     cfg = tiny_run_config("graft")
     torch.manual_seed(0)

@@ -197,6 +197,21 @@ def test_target_uses_a_random_pair_of_the_ensemble_and_the_mc_floor():
     assert floored.tolist() == pytest.approx([0.5, 0.9, 0.0]) and info["critic/mc_floor_share"] == pytest.approx(2 / 3)
 
 
+def test_each_critic_update_draws_its_pair_from_the_batchs_one_read_of_the_target_critics(monkeypatch):
+    learner = _learner(_tiny_stable())
+    reads = []
+    learner.critic_target.register_forward_hook(lambda module, args, output: reads.append(output.detach().clone()))
+    pairs = []
+    inner = losses.critic_target
+    monkeypatch.setattr(losses, "critic_target", lambda r, m, next_q, g: pairs.append(next_q) or inner(r, m, next_q, g))
+    learner.critic_step()
+    assert len(reads) == 1 and reads[0].shape[0] == 10  # every target critic, once for the batch
+    assert len(pairs) == learner.cfg.learner.critic_updates
+    for pair in pairs:  # two of the ten rows read, as drawn for this update
+        assert pair.shape == (2, reads[0].shape[1])
+        assert all(any(torch.equal(row, full) for full in reads[0]) for row in pair)
+
+
 # ----- the gate ---------------------------------------------------------------------------------------------
 
 
