@@ -15,6 +15,11 @@ BENCHMARKS = (
     ("success", "console.commands.bench_success", "the paper's Table 1 in simulation: 4 methods x 4 tasks x seeds"),
     ("fit", "console.commands.bench_fit", "pretraining variants: held-out behaviour-cloning error of the prior"),
     ("demo-bc", "console.commands.bench_demo_bc", "offline BC on the adaptation demos: how far they move the prior"),
+    (
+        "clone",
+        "console.commands.bench_clone",
+        "behaviour cloning given the true state, no images: a better encoder's ceiling",
+    ),
     ("critic", "console.commands.bench_critic", "fresh critics on a run's replay: what their action gradient says"),
     ("locate", "console.commands.bench_locate", "how precisely the critics' inputs place the task's objects"),
     ("follow", "console.commands.bench_follow", "does the policy's end effector follow the objects' layout"),
