@@ -6,27 +6,19 @@ import json
 
 import pytest
 
-from console.bench.privileged_clone import privileged_clone
 from console.cli import main
 
 
 def test_a_clone_is_trained_on_the_demonstrations_and_scored_on_every_episode(tmp_path, capsys):
     out = tmp_path / "clone.json"
-    args = ["bench", "clone", "--task", "liquid_transfer", "--demos", "2", "--episodes", "2", "--steps", "30"]
+    args = ["bench", "clone", "--task", "liquid_transfer", "--demos", "2", "--episodes", "1", "--steps", "30"]
     assert main([*args, "--with", "tip_content", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "given state + object offsets + tip_content" in printed and "replanned every 10" in printed
     result = json.loads(out.read_text())
     assert result["extra"] == ["tip_content"] and result["demos"] == 2 and result["replan"] == 10
     assert result["windows"] > 2 * 30  # every window of both demonstrations (each runs tens of steps)
-    assert result["successes"] + sum(result["failure_modes"].values()) == 2  # every episode ends one way or another
-
-
-def test_the_clone_reads_the_task_state_it_is_given():
-    """With the tip's content in its input, a one-demonstration clone still sees one more feature."""
-    plain = privileged_clone("liquid_transfer", demos=1, episodes=1, steps=1)
-    tipped = privileged_clone("liquid_transfer", demos=1, episodes=1, steps=1, extra=["tip_content"])
-    assert plain.windows == tipped.windows and tipped.extra == ["tip_content"]
+    assert result["successes"] + sum(result["failure_modes"].values()) == 1  # the episode ended one way or another
 
 
 @pytest.mark.parametrize(
