@@ -104,7 +104,6 @@ def run_config(
 ) -> BenchRow:
     # A recipe's whole iteration is timed: its critic warm-up is left out, so every timed step updates the actor.
     base = apply_recipe(method_config(method), recipe)
-    base = dataclasses.replace(base, learner=dataclasses.replace(base.learner, critic_warmup=0))
     policy, model_cfg = backbone.policy(base.model, seed)
     cfg = dataclasses.replace(
         base,
@@ -112,7 +111,7 @@ def run_config(
         model=model_cfg,
         cache=dataclasses.replace(base.cache, enabled=cache == "on"),
         replay=dataclasses.replace(base.replay, batch_size=batch_size),
-        learner=dataclasses.replace(base.learner, publish_period=10**9),
+        learner=dataclasses.replace(base.learner, publish_period=10**9, critic_warmup=0),
     )
     buffers = build_buffers(cfg, seed, replay)
     if backbone.backbone != "embedded":  # a frame's prefix states may be megabytes: hold the whole replay

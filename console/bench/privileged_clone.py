@@ -3,8 +3,9 @@
 An MLP maps the robot's state and the objects' true planar offsets (what a perfect encoder of the images
 could give at best), optionally with a piece of task state the robot's state does not carry, to the
 scripted expert's noiseless chunk, on demonstrations recorded as pretraining records them (expert action
-noise, DART labels). Then it drives the task, with no images, on the evaluation seeds. Where this clone
-fails, no better image encoder lets the prior's action head succeed by cloning the same demonstrations.
+noise, DART labels). Then it drives the task, with no images, on the evaluation seeds. It is no ceiling
+for the image prior (its recipe gets more out of the same data on the Petri dish); what it tells is whether
+cloning fails for want of information the robot's state and layout do not carry.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import torch
 from torch import nn
 
 import sim
+from console.run.evaluation import EVAL_SEED
 
-DEMO_SEED = 20_000  # clear of the adaptation demonstrations (10,000...) and of evaluation (1,000,000...)
-EVAL_SEED = 1_000_000  # `graft eval`'s seeds
+DEMO_SEED = 20_000  # clear of the adaptation demonstrations (10,000...) and of evaluation (EVAL_SEED...)
 
 
 def _tip_content(env) -> list[float]:
@@ -56,7 +57,7 @@ def privileged_clone(
     demos: int = 100,
     episodes: int = 30,
     horizon: int = 10,
-    replan: int = 5,
+    replan: int | None = None,
     steps: int = 6000,
     extra: list[str] | None = None,
     noise: float = 0.3,
@@ -68,6 +69,7 @@ def privileged_clone(
             raise ValueError(f"unknown task state {name!r}; expected one of {sorted(TASK_STATE)}")
         if TASK_STATE[name][0] != task:
             raise ValueError(f"task state {name!r} belongs to {TASK_STATE[name][0]}, not {task}")
+    replan = sim.TASKS[task].execute_steps if replan is None else replan  # the product's actor's e by default
     if not 1 <= replan <= horizon:
         raise ValueError(f"replan must be between 1 and the horizon ({horizon}), got {replan}")
     env = sim.make(task, render=False)

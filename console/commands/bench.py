@@ -18,7 +18,7 @@ BENCHMARKS = (
     (
         "clone",
         "console.commands.bench_clone",
-        "behaviour cloning given the true state, no images: a better encoder's ceiling",
+        "behaviour cloning given the true state, no images: does the state hold what the expert uses",
     ),
     ("critic", "console.commands.bench_critic", "fresh critics on a run's replay: what their action gradient says"),
     ("locate", "console.commands.bench_locate", "how precisely the critics' inputs place the task's objects"),

@@ -1,4 +1,4 @@
-"""`graft bench clone`: behaviour cloning with the true state, no images: the ceiling of a better encoder."""
+"""`graft bench clone`: behaviour cloning given the true state, no images: is the information there?"""
 
 from __future__ import annotations
 
@@ -39,14 +39,13 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"graft bench clone: unknown task {args.task!r}; expected one of {sorted(sim.TASKS)}")
     if min(args.demos, args.episodes, args.steps, args.horizon) < 1:
         raise SystemExit("graft bench clone: --demos, --episodes, --steps and --horizon must be positive")
-    replan = sim.TASKS[args.task].execute_steps if args.replan is None else args.replan
     try:
         result = privileged_clone(
             args.task,
             args.demos,
             args.episodes,
             args.horizon,
-            replan,
+            args.replan,
             args.steps,
             args.extra,
             args.noise,
