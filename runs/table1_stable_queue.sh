@@ -10,5 +10,8 @@ for cell in $1; do
     if [ -e runs/PAUSE ]; then echo "paused before $task $method $seed"; exit 0; fi
     graft bench success --recipe stable --out results/table1_stable --budget-steps 9000 --time-compression 2 \
       --tasks "$task" --methods "$method" --seeds "$seed"
+    # A subset's call reports that subset only: rebuild the whole grid's table and curves.
+    graft bench success --recipe stable --out results/table1_stable --budget-steps 9000 --time-compression 2 \
+      --report-only > /dev/null
   done
 done
