@@ -20,7 +20,8 @@ from graft_core.model.paligemma_presets import PRESETS, paligemma_config, sized_
 @pytest.mark.slow  # about 25 s: six learner configurations timed on a PaliGemma prefix
 def test_bench_learner_times_every_row_on_a_paligemma_prefix(tmp_path, capsys):
     out = tmp_path / "learner.json"
-    args = ["bench", "learner", "--backbone", "paligemma", "--config", "tiny", "--steps", "2", "--batch-size", "4"]
+    # One torch thread, as in test_bench_learner: two spin against each other on a busy two-core machine.
+    args = "bench learner --backbone paligemma --config tiny --steps 2 --batch-size 4 --threads 1".split()
     assert main([*args, "--online-windows", "20", "--demos", "1", "--demo-length", "10", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "paligemma tiny prefix on cpu" in text and "pi0 by FLOP count 55x" in text

@@ -21,7 +21,9 @@ def test_bench_learner_times_the_named_recipes_whole_iteration(tmp_path, capsys,
 
     monkeypatch.setattr(learner_bench, "Learner", recording_learner)
     out = tmp_path / "learner.json"
-    args = ["bench", "learner", "--recipe", "stable", "--steps", "2", "--batch-size", "4", "--online-windows", "30"]
+    # One torch thread: the test checks the wiring, and two intra-op threads on a busy two-core machine
+    # spin against each other (this command took over 600 s so, 25 s with one).
+    args = "bench learner --recipe stable --steps 2 --batch-size 4 --online-windows 30 --threads 1".split()
     assert main([*args, "--demos", "1", "--demo-length", "10", "--out", str(out)]) == 0
     assert "recipe stable" in capsys.readouterr().out
     assert json.loads(out.read_text())["recipe"] == "stable"
