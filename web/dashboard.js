@@ -73,6 +73,13 @@ function groundingText(g) {
   return views.map(([view, v]) => view + " " + fmt(100 * v.share, 0) + " % (even " + fmt(100 * v.chance, 0) + " %)").join(" · ");
 }
 
+function pacingText(p) {
+  if (p === undefined) return "–";
+  if (p === null) return "free (the sim never waits for the learner)";
+  return "at least " + fmt(p.updates_per_env_step, 2) + " · the sim waited for the learner " +
+    fmt(100 * p.held_share, 0) + " % of the time";
+}
+
 function renderStatus(s) {
   status = s;
   const r = s.rolling || {}, l = s.learner || {}, c = s.control || {};
@@ -91,6 +98,7 @@ function renderStatus(s) {
       " · replay " + fmt(l["critic/q_mean"])],
     ["attention on the task's objects", groundingText(s.grounding)],
     ["control rate (Hz)", fmt(c.rate_hz, 1) + " · p99 " + fmt(c.p99_ms, 0) + " ms"],
+    ["updates per env step", pacingText(s.pacing)],
   ];
   $("status").replaceChildren(...rows.flatMap(([k, v]) => {
     const key = document.createElement("div"), value = document.createElement("div");

@@ -9,6 +9,12 @@ from pathlib import Path
 from console.commands.run_backbone import add_run_backbone_arguments, checked_run_backbone
 from console.commands.run_scale import add_scale_arguments, check_scale
 
+# The learner's share of the console's runs. On the Petri dish, stable lifted the prior at 0.25 learner updates
+# per env step and not at the 0.055 a free-running CPU learner makes beside the sim (docs/adaptation.md). Where
+# the learner is slower than that, the sim waits for it (the robot moves slower than real time); a faster one
+# never waits.
+CONSOLE_UPDATES_PER_ENV_STEP = 0.25
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -32,6 +38,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="SECTION.KEY=VALUE",
         help="one run setting for every run this console starts, as `graft train --set` (e.g. learner.lambda_q=0)",
     )
+    parser.add_argument(
+        "--updates-per-step",
+        type=float,
+        default=None,
+        metavar="RATIO",
+        help=f"the sim waits whenever the learner has made fewer updates per env step than this (default "
+        f"{CONSOLE_UPDATES_PER_ENV_STEP:g}; 0: never wait, the learner runs free; one worker only)",
+    )
     add_run_backbone_arguments(parser)
     add_scale_arguments(parser)
     parser.add_argument("--token", default=None, help="access token when serving other hosts (default: generated)")
@@ -49,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR
 
     check_scale(args, "graft console")
+    updates_per_env_step = console_pacing(args.updates_per_step, args.backend)
     overrides = run_settings(args.overrides, args.set)
     prior_dir = args.prior_dir or str(DEFAULT_PRIOR_DIR)
     config = ManagerConfig(
@@ -58,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         demos_dir=args.demos_dir,
         num_demos=args.num_demos,
         max_episode_steps=args.max_episode_steps,
+        updates_per_env_step=updates_per_env_step,
         overrides=overrides,
         backend=args.backend,
         workers=args.workers,
@@ -83,6 +99,20 @@ def run(args: argparse.Namespace) -> int:
         manager.start(StartRequest(simulated_human=args.simulated_human))
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
     return 0
+
+
+def console_pacing(ratio: float | None, backend: str) -> float | None:
+    """--updates-per-step as the run manager takes it: None where the learner runs free."""
+    if ratio is not None and (ratio != ratio or ratio < 0):  # NaN or negative
+        raise SystemExit(f"graft console: --updates-per-step must be 0 or more, got {ratio}")
+    if backend == "ray":
+        # Several workers share one learner: one worker's steps do not measure its share.
+        if ratio:
+            raise SystemExit("graft console: --updates-per-step paces one worker's learner; with --backend ray use 0")
+        return None
+    if ratio is None:
+        return CONSOLE_UPDATES_PER_ENV_STEP
+    return ratio or None
 
 
 def run_settings(overrides_json: str, items: list[str]) -> dict[str, dict]:

@@ -58,6 +58,9 @@ class ManagerConfig:
     demos_dir: str | None = None  # shared demonstrations; None: each run records its own
     num_demos: int = 10
     realtime_hz: float = 10.0  # console mode: the control loop runs in real time
+    # The loop waits whenever the learner has made fewer updates per env step than this (None: it never waits).
+    # `graft console` holds it to console_cmd.CONSOLE_UPDATES_PER_ENV_STEP.
+    updates_per_env_step: float | None = None
     max_episode_steps: int | None = None  # None: the task's default
     overrides: dict = field(default_factory=dict)  # run-config tweaks passed to RunSpec.overrides
     learner: str = "process"  # RunSpec.learner: "thread" keeps it in this process (tests that look inside)
@@ -218,6 +221,7 @@ class RunManager:
             num_demos=cfg.num_demos,
             simulated_human=request.simulated_human,
             realtime_hz=cfg.realtime_hz,
+            updates_per_env_step=cfg.updates_per_env_step,
             learner=cfg.learner,
             overrides=cfg.overrides,
             backbone_path=cfg.backbone_path,
@@ -447,6 +451,8 @@ class RunManager:
                 chunk_value=None if runtime.actor.last_chunk is None else runtime.actor.last_chunk.value,
                 # How many samples the critics chose it from (1: the policy's one sample; ActorConfig.candidates).
                 chunk_candidates=1 if runtime.actor.last_chunk is None else runtime.actor.last_chunk.candidates,
+                # The ratio of learner updates to env steps the loop keeps, and how long it waited for it.
+                pacing=runtime.pacing(),
                 rolling=runtime.metrics.rolling(),
                 learner=learner,
                 replay={k.removeprefix("replay/"): int(v) for k, v in learner.items() if k.startswith("replay/")},

@@ -56,7 +56,7 @@ class RunSpec:
     demos_dir: str | None = None  # MCAP demonstrations; None: the run records its own under run_dir/demos
     num_demos: int = 10
     simulated_human: bool = True  # headless runs: the scripted expert steps in when recovery is unlikely
-    updates_per_env_step: float | None = None  # headless pacing of learner updates to env steps
+    updates_per_env_step: float | None = None  # the loop waits for the learner below this ratio (None: free)
     realtime_hz: float | None = None  # hold the control loop at this rate (the console's 10 Hz, the bench's sim speed)
     catch_up_s: float = 0.0  # lost time the loop may make up (the bench's sim clock); 0: each step a period apart
     learner_threads: int = 1

@@ -23,6 +23,7 @@ class StatusPanel:
             + learner_line(status.get("learner"))
             + critics_line(status.get("learner"), status.get("chunk_value"), status.get("chunk_candidates", 1))
             + grounding_line(status.get("grounding"))
+            + pacing_line(status.get("pacing"))
             + (f"\n\n*{status['error']}*" if status.get("error") else "")
         )
         if self.text.content != text:
@@ -66,6 +67,17 @@ def grounding_line(grounding: dict | None) -> str:
         return ""
     parts = [f"{view} {f['share']:.0%} (even {f['chance']:.0%})" for view, f in views.items()]
     return f"\n\nAttention on the task's objects, last {grounding['chunks']} chunks: " + " · ".join(parts)
+
+
+def pacing_line(pacing: dict | None) -> str:
+    """Why the robot may move slower than real time: the sim waits for the learner to keep its share of
+    updates per env step. Said only once the waits are a noticeable share of the time."""
+    if not pacing or pacing.get("held_share", 0.0) < 0.05:
+        return ""
+    return (
+        f"\n\nThe sim waits for the learner {pacing['held_share']:.0%} of the time "
+        f"(at least {pacing['updates_per_env_step']:g} updates per env step)"
+    )
 
 
 def populate_status_panel(server: viser.ViserServer, dashboard_url: str) -> StatusPanel:

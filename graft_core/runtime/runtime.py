@@ -40,7 +40,7 @@ from graft_core.runtime.schedule import RateSchedule
 
 @dataclass(frozen=True)
 class RuntimeConfig:
-    updates_per_env_step: float | None = None  # headless pacing: the actor waits for the learner (None: free)
+    updates_per_env_step: float | None = None  # pacing: the actor waits for the learner below this (None: free)
     learner_threads: int = 1  # torch threads of the learner (a Learner given to the runtime runs in a thread)
     actor_threads: int = 1  # torch threads of the actor (the caller's thread)
     realtime_hz: float | None = None  # hold the control loop to this rate (None: as fast as it steps)
@@ -76,6 +76,8 @@ class AdaptationRuntime:
         self._start_time = time.monotonic() - wall_offset_s
         # (env steps, learner iteration) when pacing began; a resumed learner starts at its checkpoint's iteration.
         self._pacing_origin: tuple[int, int] | None = None
+        self._pacing_started: float | None = None  # monotonic time pacing began
+        self.pacing_held_s = 0.0  # how long the loop has waited for the learner since pacing began
         self._stop = threading.Event()
         self._reset_request = threading.Event()
 
@@ -218,14 +220,38 @@ class AdaptationRuntime:
         return self.actor.act(obs), False
 
     def _pace(self) -> None:
-        """Headless runs keep a fixed ratio of learner updates to env steps once learning has started,
-        so the sim's faster-than-real-time stepping does not change how much the policy learns per step."""
+        """Keep a fixed ratio of learner updates to env steps once learning has started, so neither a fast sim
+        nor a slow learner changes how much the policy learns per step. A reset request or a stop ends the wait
+        (a paused run's learner makes no updates)."""
         ratio = self.cfg.updates_per_env_step
         if ratio is None or not self.learner.ready():
             return
         if self._pacing_origin is None:
             self._pacing_origin = (self.env_steps, self.learner.iteration)
+            self._pacing_started = time.monotonic()
         start_steps, start_iteration = self._pacing_origin
         owed = start_iteration + ratio * (self.env_steps - start_steps)
-        while self.learner.iteration < owed and not self._stop.is_set() and self.learner.error is None:
+        if self.learner.iteration >= owed:
+            return
+        waited_from = time.monotonic()
+        while (
+            self.learner.iteration < owed
+            and not self._stop.is_set()
+            and not self._reset_request.is_set()
+            and self.learner.error is None
+        ):
             time.sleep(0.001)
+        self.pacing_held_s += time.monotonic() - waited_from
+
+    def pacing(self) -> dict | None:
+        """The pacing's figures for a status: the ratio kept, and the share of the time since pacing began that
+        the loop waited for the learner (None when the run does not pace)."""
+        ratio = self.cfg.updates_per_env_step
+        if ratio is None:
+            return None
+        since = 0.0 if self._pacing_started is None else time.monotonic() - self._pacing_started
+        return {
+            "updates_per_env_step": ratio,
+            "held_s": round(self.pacing_held_s, 3),
+            "held_share": min(self.pacing_held_s / since, 1.0) if since > 0 else 0.0,
+        }

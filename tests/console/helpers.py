@@ -30,7 +30,11 @@ def tiny_prior(directory: Path) -> Path:
 
 
 def tiny_manager(
-    root: Path, realtime_hz: float = 10.0, max_episode_steps: int = EPISODE_STEPS, learner: str = "process"
+    root: Path,
+    realtime_hz: float = 10.0,
+    max_episode_steps: int = EPISODE_STEPS,
+    learner: str = "process",
+    updates_per_env_step: float | None = None,
 ) -> RunManager:
     """`learner` "thread" keeps the learner in this process, for tests that look into its replay."""
     prior = tiny_prior(root / "prior")
@@ -43,6 +47,7 @@ def tiny_manager(
             max_episode_steps=max_episode_steps,
             overrides=OVERRIDES,
             learner=learner,
+            updates_per_env_step=updates_per_env_step,
         )
     )
 

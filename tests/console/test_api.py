@@ -15,7 +15,7 @@ from console.server.app import create_app
 from console.server.settings import ServerSettings
 from graft_core.episode_log import read_episode, read_proposals
 from graft_core.replay.windows import frame_key
-from tests.console.helpers import LOOPBACK, blocked_in_hold, tiny_manager, wait_for
+from tests.console.helpers import LOOPBACK, blocked_in_hold, tiny_manager, wait_for, wait_running
 
 ALICE, BOB = {"X-Graft-Owner": "alice"}, {"X-Graft-Owner": "bob"}
 
@@ -417,7 +417,6 @@ def test_runs_listing_skips_folders_it_cannot_serve(tmp_path, live):
 def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_from_it(tmp_path):
     from console.live.run_manager import StartRequest
     from console.run.training import trained_policy
-    from tests.console.helpers import wait_running
 
     manager = tiny_manager(tmp_path, realtime_hz=200.0)
     manager.start(StartRequest(budget_minutes=5, name="again"))
@@ -444,6 +443,30 @@ def test_a_console_run_keeps_its_learner_and_a_restart_under_its_name_goes_on_fr
     finally:
         learner.stop(save=False)
         manager.live.close()
+
+
+@pytest.mark.slow  # a live run (seconds)
+def test_a_paced_console_run_waits_for_its_learner_records_the_ratio_and_says_so(tmp_path):
+    from console.live.run_manager import StartRequest
+    from console.viewer.status_panel import pacing_line
+
+    # A sim at 200 Hz outruns the learner process, so keeping 0.5 updates per env step makes the loop wait.
+    manager = tiny_manager(tmp_path, realtime_hz=200.0, updates_per_env_step=0.5)
+    manager.start(StartRequest(budget_minutes=5, name="paced"))
+    wait_running(manager)
+    try:
+        wait_for(lambda: (manager.status().get("pacing") or {}).get("held_s", 0) > 0.5, 120)
+        runtime = manager.run.runtime
+        start_steps, start_iteration = runtime._pacing_origin
+        assert runtime.learner.iteration >= start_iteration + 0.5 * (runtime.env_steps - 1 - start_steps)
+        pacing = manager.status()["pacing"]
+        assert pacing["updates_per_env_step"] == 0.5 and 0 < pacing["held_share"] <= 1
+        assert json.loads((tmp_path / "runs" / "paced" / "run.json").read_text())["updates_per_env_step"] == 0.5
+        line = pacing_line({**pacing, "held_share": 0.4})
+        assert "waits for the learner 40% of the time" in line and "0.5 updates per env step" in line
+        assert pacing_line({**pacing, "held_share": 0.01}) == ""  # a wait too short to notice is not said
+    finally:
+        manager.stop(wait=60)
 
 
 def test_control_without_a_live_run(tmp_path):

@@ -135,3 +135,17 @@ def test_several_workers_need_the_ray_backend_on_train_and_console(command):
         check_scale(parser.parse_args(["--backend", "ray", "--workers", "0"]), f"graft {command}")
     pytest.importorskip("ray")
     check_scale(parser.parse_args(["--backend", "ray", "--workers", "3"]), f"graft {command}")
+
+
+def test_the_console_keeps_the_learners_share_by_default_and_refuses_what_it_cannot_keep():
+    from console.commands.console_cmd import CONSOLE_UPDATES_PER_ENV_STEP, console_pacing
+
+    assert console_pacing(None, "local") == CONSOLE_UPDATES_PER_ENV_STEP == 0.25
+    assert console_pacing(0.5, "local") == 0.5
+    assert console_pacing(0.0, "local") is None  # 0: the learner runs free, the sim never waits
+    assert console_pacing(None, "ray") is None and console_pacing(0.0, "ray") is None
+    with pytest.raises(SystemExit, match="with --backend ray use 0"):
+        console_pacing(0.25, "ray")
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(SystemExit, match="must be 0 or more"):
+            console_pacing(bad, "local")

@@ -236,3 +236,40 @@ def test_a_reset_during_the_hold_before_an_episodes_first_step_is_dropped_and_th
     row = runtime.run_episode(seed=0)
     assert env.calls[:4] == [("hold", 0), ("hold", 0), ("choose", 0), ("step", 0)]
     assert row["failure_mode"] != "reset" and not runtime._reset_request.is_set()
+
+
+class _StalledLearner:
+    """A learner link whose learner is ready but makes no updates (a paused or very slow one)."""
+
+    def __init__(self, inner):
+        self.inner, self.publisher, self.iteration, self.error = inner, inner.publisher, 0, None
+
+    def ready(self):
+        return True
+
+    def __getattr__(self, name):  # episodes, checkpoints and stats go to the real link
+        return getattr(self.inner, name)
+
+
+def test_the_loop_waits_for_a_stalled_learner_counts_the_wait_and_a_reset_ends_it(tmp_path):
+    import threading
+    import time
+
+    runtime = _runtime(tmp_path, with_human=False, ratio=0.5)
+    runtime.learner = _StalledLearner(runtime.learner)
+    assert runtime.pacing() == {"updates_per_env_step": 0.5, "held_s": 0.0, "held_share": 0.0}
+    rows = []
+    worker = threading.Thread(target=lambda: rows.append(runtime.run_episode(seed=0)), daemon=True)
+    worker.start()
+    time.sleep(0.5)
+    # The first step owed no update; the second owes one the learner never makes, so the loop waits there.
+    assert worker.is_alive() and runtime.env_steps == 1
+    runtime.request_reset()
+    worker.join(10)
+    assert not worker.is_alive() and rows[0]["length"] == 1 and rows[0]["failure_mode"] == "reset"
+    pacing = runtime.pacing()
+    assert pacing["held_s"] >= 0.4 and 0.5 < pacing["held_share"] <= 1.0
+
+
+def test_an_unpaced_run_reports_no_pacing(tmp_path):
+    assert _runtime(tmp_path, ratio=None).pacing() is None
