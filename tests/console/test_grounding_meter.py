@@ -48,23 +48,33 @@ def test_the_console_status_carries_the_live_runs_grounding(live):
     assert manager.status()["grounding"]["chunks"] >= 1
 
 
-def test_the_grounding_bench_reads_only_the_chunks_since_its_last_reading():
+def test_the_grounding_bench_reads_only_the_chunks_and_episodes_since_its_last_reading():
     from types import SimpleNamespace
 
     from console.commands.bench_grounding import _reading
 
     meter = GroundingMeter(_Regions(), ["side", "wrist"])
     learner = SimpleNamespace(stats=lambda: {"iteration": 7.0})
-    runtime = SimpleNamespace(learner=learner, actor=SimpleNamespace(policy_version=5), episode_index=2)
+    pacing = {"updates_per_env_step": 0.25, "held_s": 3.0, "held_share": 0.4}
+    runtime = SimpleNamespace(
+        learner=learner, actor=SimpleNamespace(policy_version=5), episode_index=2, env_steps=90, pacing=lambda: pacing
+    )
     config = SimpleNamespace(model=SimpleNamespace(prefix=SimpleNamespace(views=("side", "wrist"))))
-    manager = SimpleNamespace(grounding=meter, run=SimpleNamespace(runtime=runtime, config=config))
+    history = [{"autonomous_success": True, "intervened": False}]
+    manager = SimpleNamespace(
+        grounding=meter, run=SimpleNamespace(runtime=runtime, config=config), history=lambda: list(history)
+    )
     meter.observe(_chunk([[0.0, 0.0, 1.0, 1.0]]))  # all outside
     first, seen = _reading(manager, 0, started=0.0)
     meter.observe(_chunk([[1.0, 0.0, 0.0, 0.0]]))  # all inside
-    second, seen = _reading(manager, seen, started=0.0)
+    history += [{"autonomous_success": False, "intervened": True}, {"autonomous_success": False, "intervened": False}]
+    second, seen = _reading(manager, seen, started=0.0, episodes_since=first["new_episodes"])
     assert (first["chunks"], second["chunks"], seen) == (1, 1, 2)
     assert first["side"]["share"] == pytest.approx(0.0) and second["side"]["share"] == pytest.approx(1.0)
     assert second["learner_updates"] == 7 and second["policy_version"] == 5 and "wrist" not in second
+    assert (first["new_episodes"], first["autonomous_successes"], first["intervened"]) == (1, 1, 0)
+    assert (second["new_episodes"], second["autonomous_successes"], second["intervened"]) == (2, 0, 1)
+    assert second["sim_waited_share"] == 0.4 and second["env_steps"] == 90
 
 
 def test_the_console_status_carries_the_critics_value_of_the_chunk_in_use(live):
