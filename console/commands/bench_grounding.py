@@ -1,7 +1,7 @@
 """`graft bench grounding`: what a person watching a console run sees change, reading by reading.
 
 Starts the run `make console` starts (the console's run manager with its defaults: the shipped prior,
-`centrifuge_tube_load`, `graft`, the `stable` recipe, the loop at 10 Hz in real time waiting for the learner
+its default task, `graft`, the `stable` recipe, the loop at 10 Hz in real time waiting for the learner
 below the console's updates per env step, the learner in its own process, no simulated human), and every
 `--every` seconds reads what the console's status shows: the share of each view's attention inside the task's
 proposal regions over the chunks sampled since the last reading (`console.live.grounding_meter`), beside the
@@ -20,7 +20,7 @@ from console.commands.bench import write_figures
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default="centrifuge_tube_load", help="sim task (the console's default)")
+    parser.add_argument("--task", default=None, help="sim task (default: the console's)")
     parser.add_argument("--method", default="graft", help="method preset")
     parser.add_argument("--minutes", type=float, default=10.0, help="how long the run goes on (real time)")
     parser.add_argument("--every", type=float, default=60.0, help="seconds between readings")
@@ -69,7 +69,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.minutes <= 0 or args.every <= 0:
         raise SystemExit("graft bench grounding: --minutes and --every must be above 0")
+    from console.run.factory import DEFAULT_TASK
+
     pacing = console_pacing(args.updates_per_step, "local")
+    args.task = args.task or DEFAULT_TASK
     scratch = Path(tempfile.mkdtemp(prefix="graft-bench-grounding-"))
     manager = RunManager(ManagerConfig(runs_dir=scratch / "runs", updates_per_env_step=pacing))
     manager.start(

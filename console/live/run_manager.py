@@ -31,7 +31,7 @@ from console.live.grounding_meter import GroundingMeter
 from console.live.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.live.ray_workers import RayWorkers, worker_summary
 from console.live.teleop import Teleop
-from console.run.factory import Run, RunSpec, build_run
+from console.run.factory import DEFAULT_TASK, Run, RunSpec, build_run
 from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_frozen_success
 from graft_core.config import METHODS
 from graft_core.recipes import DEFAULT_RECIPE, RECIPES
@@ -75,7 +75,7 @@ class ManagerConfig:
 
 @dataclass
 class StartRequest:
-    task: str = "centrifuge_tube_load"
+    task: str = DEFAULT_TASK
     method: str = "graft"
     recipe: str = DEFAULT_RECIPE
     budget_minutes: float = 45.0

@@ -39,7 +39,9 @@ from graft_core.runtime.metrics import EpisodeOutcome, RunMetrics, read_metrics
 from graft_core.runtime.runtime import AdaptationRuntime, RuntimeConfig
 from graft_core.types import EpisodeRecord
 
-DEFAULT_TASK = "centrifuge_tube_load"
+# The task a run gets when none is named (`make console`'s first run, `graft train`): the Petri dish, the one
+# task on which online adaptation has been measured to lift the shipped prior (docs/adaptation.md).
+DEFAULT_TASK = "petri_dish_delid"
 
 
 @dataclass(frozen=True)

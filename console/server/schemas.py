@@ -15,6 +15,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 
 import sim
 from console.live.run_manager import MAX_BUDGET_MIN, RUN_NAME
+from console.run.factory import DEFAULT_TASK
 from console.server.episodes import KINDS
 from graft_core.config import METHODS
 from graft_core.recipes import DEFAULT_RECIPE, RECIPES
@@ -40,7 +41,7 @@ class StartBody(BaseModel):
     model_config = ConfigDict(strict=True)
 
     task: str = Field(
-        "centrifuge_tube_load",
+        DEFAULT_TASK,
         description="a sim task name (GET /api/options)",
         json_schema_extra={"enum": sorted(sim.TASKS)},
     )

@@ -66,6 +66,9 @@ class FakeRuntime:
     def request_reset(self) -> None:
         self.reset_requested.set()
 
+    def pacing(self) -> None:  # an unpaced run
+        return None
+
 
 class TimedTask(FakeTask):
     """A fake task whose episodes end (truncated) after `length` steps."""
