@@ -56,6 +56,9 @@ class SuccessBenchConfig:
     # learner has fewer than this many updates per env step, so a cell's learning does not depend on what
     # else the machine runs (a recipe study's pieces are compared at equal updates).
     updates_per_env_step: float | None = None
+    # True (the protocol): the scripted expert steps in when the task says recovery is unlikely, as a person
+    # would. False: nobody steps in, as in a console run that is only watched.
+    simulated_human: bool = True
     eval_episodes: int = 50
     prior_dir: Path = DEFAULT_PRIOR_DIR
     learner_threads: int = 1
@@ -151,6 +154,7 @@ def protocol(cfg: SuccessBenchConfig, task: str) -> dict:
         "time_compression": cfg.time_compression,
         "catch_up_s": cfg.catch_up_s,
         "updates_per_env_step": cfg.updates_per_env_step,
+        "simulated_human": cfg.simulated_human,
         "eval_episodes": cfg.eval_episodes,
         "task_version": sim.TASKS[task].version,
     }
@@ -164,6 +168,7 @@ def check_finished_protocol(path: Path, cell: dict, cfg: SuccessBenchConfig) -> 
         "time_compression": cell.get("time_compression"),
         "catch_up_s": cell.get("catch_up_s", 0.0),
         "updates_per_env_step": cell.get("paced_updates_per_env_step"),  # cells from before: free-running
+        "simulated_human": cell.get("simulated_human", True),  # cells from before: the expert stepped in
         "eval_episodes": cell.get("eval_episodes"),
         "task_version": cell.get("task_version", 1),  # cells from before tasks had versions: version 1
     }
@@ -185,6 +190,7 @@ def check_started_protocol(run_dir: Path, task_version: int, cfg: SuccessBenchCo
         recorded["time_compression"] = None if hz is None else hz / 10.0
         recorded["catch_up_s"] = saved.get("catch_up_s", 0.0)
         recorded["updates_per_env_step"] = saved.get("updates_per_env_step")
+        recorded["simulated_human"] = saved.get("simulated_human", True)
     current = protocol(cfg, task)
     _refuse_other_protocol(run_dir, recorded, {k: current[k] for k in recorded})
 
@@ -249,7 +255,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         seed=seed,
         prior_dir=portable_path(cfg.prior_dir),
         demos_dir=portable_path(cfg.out_dir / "demos" / task),
-        simulated_human=True,
+        simulated_human=cfg.simulated_human,
         realtime_hz=10.0 * cfg.time_compression,
         catch_up_s=cfg.catch_up_s,
         updates_per_env_step=cfg.updates_per_env_step,
@@ -295,6 +301,7 @@ def run_cell(cfg: SuccessBenchConfig, task: str, method: str, seed: int, progres
         "time_compression": cfg.time_compression,
         "catch_up_s": cfg.catch_up_s,
         "paced_updates_per_env_step": cfg.updates_per_env_step,
+        "simulated_human": cfg.simulated_human,
         "task_version": version,
         "machine": machine_summary(),
         "sitting": {**clock.summary(), "resumed": resumed},

@@ -191,9 +191,9 @@ def _pacing(cfg: SuccessBenchConfig) -> str:
         text = f"the loop making up to {cfg.catch_up_s:g} s of lost time (caught-up pacing)"
     else:
         text = "every step at least a period after the last (step-paced)"
-    if cfg.updates_per_env_step is None:
-        return text + "."
-    return text + f", and waiting for the learner below {cfg.updates_per_env_step:g} updates per env step."
+    if cfg.updates_per_env_step is not None:
+        text += f", and waiting for the learner below {cfg.updates_per_env_step:g} updates per env step"
+    return text + ("." if cfg.simulated_human else "; nobody stepping in (no simulated human).")
 
 
 def _recipe(cfg: SuccessBenchConfig) -> str:

@@ -38,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also hold the loop whenever the learner has fewer updates per env step than this (default: the "
         "learner runs free); a study's cells then learn alike whatever else the machine runs",
     )
+    parser.add_argument(
+        "--no-simulated-human",
+        dest="simulated_human",
+        action="store_false",
+        help="nobody steps in during training (default: the scripted expert does when recovery is unlikely)",
+    )
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument(
         "--recipe",
@@ -70,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             time_compression=args.time_compression,
             catch_up_s=args.catch_up_s,
             updates_per_env_step=args.updates_per_step,
+            simulated_human=args.simulated_human,
             eval_episodes=args.eval_episodes,
             recipe=args.recipe,
             overrides=parse_overrides(args.set, "graft bench success"),

@@ -271,6 +271,7 @@ def test_a_cell_made_under_another_budget_sim_speed_pacing_or_evaluation_is_refu
         ({"time_compression": 4.0}, r"time_compression 4.0 \(now 8.0\)"),
         ({"catch_up_s": 0.0}, r"catch_up_s 0.0 \(now 1.0\)"),
         ({"paced_updates_per_env_step": 0.05}, r"updates_per_env_step 0.05 \(now None\)"),
+        ({"simulated_human": False}, r"simulated_human False \(now True\)"),
         ({"eval_episodes": 5}, r"eval_episodes 5 \(now 50\)"),
     ):
         (folder / "cell.json").write_text(json.dumps({**same, **other}))
@@ -290,6 +291,9 @@ def test_a_cell_made_under_another_budget_sim_speed_pacing_or_evaluation_is_refu
     paced = {**same, "paced_updates_per_env_step": 0.05}
     (folder / "cell.json").write_text(json.dumps(paced))
     assert run_cell(dataclasses.replace(cfg, updates_per_env_step=0.05), "liquid_transfer", "graft", 0, progress=False)
+    # A cell trained with nobody stepping in belongs to a table without the simulated human only.
+    (folder / "cell.json").write_text(json.dumps({**same, "simulated_human": False}))
+    assert run_cell(dataclasses.replace(cfg, simulated_human=False), "liquid_transfer", "graft", 0, progress=False)
     with pytest.raises(ValueError, match="updates_per_env_step must be positive"):
         check_config(dataclasses.replace(cfg, updates_per_env_step=0.0))
 
@@ -308,6 +312,9 @@ def test_an_interrupted_cell_resumes_only_under_the_budget_sim_speed_and_pacing_
         run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
     (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0}))  # started step-paced
     with pytest.raises(RuntimeError, match=r"catch_up_s 0.0 \(now 1.0\)"):
+        run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
+    (folder / "run.json").write_text(json.dumps({"realtime_hz": 80.0, "catch_up_s": 1.0, "simulated_human": False}))
+    with pytest.raises(RuntimeError, match=r"simulated_human False \(now True\)"):
         run_cell(cfg, "petri_dish_delid", "rl-cp", 0, progress=False)
     assert json.loads((folder / "budget.json").read_text())["env_steps"] == 27_000, "the budget was rewritten"
 
