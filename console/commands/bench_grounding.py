@@ -50,8 +50,8 @@ def _reading(manager, since: int, started: float, episodes_since: int = 0) -> tu
     row = {
         "minutes": (time.monotonic() - started) / 60,
         "learner_updates": int(learner.get("iteration", 0)),
-        "policy_version": manager.run.runtime.actor.policy_version,
-        "episodes": manager.run.runtime.episode_index,
+        "policy_version": runtime.actor.policy_version,
+        "episodes": runtime.episode_index,
         "env_steps": runtime.env_steps,
         "new_episodes": len(episodes),
         "autonomous_successes": sum(bool(e.get("autonomous_success")) for e in episodes),
@@ -66,18 +66,17 @@ def _reading(manager, since: int, started: float, episodes_since: int = 0) -> tu
 def run(args: argparse.Namespace) -> int:
     from console.commands.console_cmd import console_pacing
     from console.live.run_manager import ManagerConfig, RunManager, StartRequest
+    from console.run.factory import DEFAULT_TASK
 
     if args.minutes <= 0 or args.every <= 0:
         raise SystemExit("graft bench grounding: --minutes and --every must be above 0")
-    from console.run.factory import DEFAULT_TASK
-
     pacing = console_pacing(args.updates_per_step, "local")
-    args.task = args.task or DEFAULT_TASK
+    task = args.task or DEFAULT_TASK
     scratch = Path(tempfile.mkdtemp(prefix="graft-bench-grounding-"))
     manager = RunManager(ManagerConfig(runs_dir=scratch / "runs", updates_per_env_step=pacing))
     manager.start(
         StartRequest(
-            task=args.task,
+            task=task,
             method=args.method,
             budget_minutes=args.minutes + 5,
             simulated_human=args.simulated_human,
@@ -105,6 +104,6 @@ def run(args: argparse.Namespace) -> int:
             )
     finally:
         manager.stop(wait=60)
-    figures = {"task": args.task, "method": args.method, "minutes": args.minutes, "updates_per_env_step": pacing}
+    figures = {"task": task, "method": args.method, "minutes": args.minutes, "updates_per_env_step": pacing}
     write_figures(args.out, {**figures, "simulated_human": args.simulated_human, "readings": rows})
     return 0
