@@ -43,6 +43,9 @@ from graft_core.types import EpisodeRecord, FrameKey, ProposalMasks
 STATS_PERIOD_S = 0.25  # how often the child reports its figures
 START_TIMEOUT_S = 300.0  # how long a resumed run waits for its learner's restored weights
 MAX_FAILED_STARTS = 3  # learners in a row that died before their first update: the run fails
+# Events in a row that cannot be read (snapshots of an exited learner) before a drain gives up: bounds the loop
+# should the queue's pipe itself fail with OSError on every read.
+MAX_UNREADABLE_EVENTS = 1000
 
 
 @dataclass(frozen=True)
@@ -264,19 +267,25 @@ class LearnerProcess:
         return False
 
     def _drain(self, timeout: float) -> None:
+        """Handle the events waiting now (after waiting up to `timeout` for the first). A weight snapshot read
+        after its learner exited cannot be rebuilt (its shared memory went with the process: OSError); it is
+        skipped and reading goes on, so the figures and words queued behind it still arrive."""
         events = self._events
         if events is None:
             return
-        try:
-            event = events.get(timeout=timeout) if timeout > 0 else events.get_nowait()
-        except (queue.Empty, OSError, EOFError, ValueError):
-            return
-        while True:
-            self._handle(event)
+        wait, unreadable = timeout, 0
+        while unreadable < MAX_UNREADABLE_EVENTS:
             try:
-                event = events.get_nowait()
-            except (queue.Empty, OSError, EOFError, ValueError):
+                event = events.get(timeout=wait) if wait > 0 else events.get_nowait()
+            except queue.Empty:
                 return
+            except (EOFError, ValueError):  # the queue itself is closed or broken
+                return
+            except OSError:
+                wait, unreadable = 0.0, unreadable + 1
+                continue
+            wait, unreadable = 0.0, 0
+            self._handle(event)
 
     def _handle(self, event: tuple) -> None:
         kind = event[0]

@@ -111,6 +111,30 @@ def test_a_learner_that_cannot_start_fails_the_run_with_its_error(tmp_path):
     assert "no prior here" in str(link.error) and link.stats()["state"] == "failed"
 
 
+def publish_then_exit(events) -> None:
+    """A learner's last words as its process sends them: weight snapshots (tensors in shared memory), then its
+    final figures; then it exits, taking the snapshots' shared memory with it."""
+    for version in (1, 2, 3):
+        state = {"w": torch.full((4,), float(version)).share_memory_()}
+        events.put(("weights", version, state, time.monotonic(), None, False))
+    events.put(("stats", {"replay/online": 558.0}))
+    events.close()
+    events.join_thread()
+
+
+@pytest.mark.slow  # spawns a process
+def test_figures_queued_behind_an_exited_learners_snapshots_still_arrive(tmp_path):
+    link = LearnerProcess(build_toy_learner, tmp_path / "learner.pt")
+    events = link._ctx.Queue()
+    child = link._ctx.Process(target=publish_then_exit, args=(events,))
+    child.start()
+    child.join(60)
+    link._events = events  # the supervisor's view of that learner's queue, read after it exited
+    link._drain(0.0)
+    # Each snapshot is unreadable now; a drain that gave up at the first would leave the figures unread.
+    assert link.stats()["replay/online"] == 558.0 and link.publisher.latest() is None
+
+
 PARENT = textwrap.dedent(
     """
     import sys, time

@@ -272,5 +272,7 @@ def test_a_learner_killed_mid_run_is_restarted_with_nothing_lost_or_doubled(tiny
     assert final["episodes"] == len(records) and final["iteration"] > killed["iteration"]
     # Replay in the restarted learner holds every finished episode exactly once.
     rebuilt = replay_from_logs(spec, tmp_path / "run", run.config, records)
-    assert link.stats()["replay/online"] == rebuilt.num_online
+    stats = link.stats()
+    assert stats["episodes"] == len(records), (stats, link.last_error)
+    assert stats["replay/online"] == rebuilt.num_online, (stats, link.last_error)
     assert link.stats()["replay/frames"] == len(rebuilt.frames)
