@@ -137,6 +137,10 @@ class ReplayConfig:
     min_online_windows: int = 100  # learning starts once online replay holds this many
     batch_size: int = 64  # half online, half demo
     takeover_ends_attempt: bool = False  # True: a takeover is a worthless terminal state for the policy's windows
+    # Not the paper (False: a cut-off episode's last state is bootstrapped from): True, as HIL-SERL's robot
+    # envs end an episode at its time limit, an episode cut off before it ended (the time limit or a reset)
+    # ends its attempt in a worthless terminal state, so a stall to the time limit is worth nothing.
+    truncation_ends_attempt: bool = False
     demo_windows: Literal["any_step", "human_start"] = "any_step"  # online windows the demo buffer also takes
     # Not the paper: every window of an autonomous success (no intervention) also enters the demo buffer,
     # so L_BC imitates the policy's own successes (self-imitation) beside the demonstrations.

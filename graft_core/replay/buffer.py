@@ -132,7 +132,13 @@ class ReplayBuffers:
 
     def _windows(self, episode: EpisodeRecord) -> list[Window]:
         cfg = self.config
-        return episode_windows(episode, cfg.horizon, cfg.takeover_ends_attempt, cfg.gamma)
+        return episode_windows(
+            episode,
+            cfg.horizon,
+            cfg.takeover_ends_attempt,
+            cfg.gamma,
+            truncation_ends_attempt=cfg.truncation_ends_attempt,
+        )
 
     def add_demonstration(self, episode: EpisodeRecord) -> int:
         """Every window of a recorded demonstration goes to the demo buffer; returns their number."""

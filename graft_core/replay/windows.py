@@ -15,6 +15,10 @@ j = 0 .. T-1 of an episode with T steps and T + 1 observations s_0 .. s_T.
   so the window with j + H == T keeps m = 1, and windows with j + H > T are dropped (there is no
   s_{j+H} to bootstrap from, and padding would invent actions that were never executed). An
   episode shorter than H yields no windows. `terminated` takes precedence when both flags are set.
+- Optionally a cut-off episode ends its attempt (`truncation_ends_attempt=True`, as HIL-SERL's robot
+  envs end an episode at its time limit): a truncated episode is then cut like a terminated one, its
+  last state worth nothing, so a policy that stalls until the time limit learns that the stall is
+  worthless instead of bootstrapping from a critic's guess at the stalled state.
 - Human corrections (the paper: "replay windows may cross replanning blocks and include human
   corrections"): a window that spans steps with h_t = 1 is kept with the actions actually executed
   (the person's where h_t = 1, the policy's elsewhere) and has `has_intervention` set; the replay
@@ -75,7 +79,11 @@ def takeover_after(interventions: np.ndarray) -> np.ndarray:
 
 
 def episode_windows(
-    episode: EpisodeRecord, horizon: int, takeover_ends_attempt: bool = False, gamma: float | None = None
+    episode: EpisodeRecord,
+    horizon: int,
+    takeover_ends_attempt: bool = False,
+    gamma: float | None = None,
+    truncation_ends_attempt: bool = False,
 ) -> list[Window]:
     """All valid windows of `episode`, in step order (see the module docstring for the end rules); `gamma`
     (default ReplayConfig's) discounts the windows' Monte-Carlo returns, once per window."""
@@ -89,7 +97,7 @@ def episode_windows(
     rewards = np.asarray(episode.rewards, dtype=np.float32)
     interventions = np.asarray(episode.interventions, dtype=bool)
     eid = episode.episode_id
-    terminated = bool(episode.terminated)
+    terminated = bool(episode.terminated) or (truncation_ends_attempt and bool(episode.truncated))
     # Cumulative sums give every R_j and "any h_t in the span" without a per-window loop over steps.
     reward_cum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
     interv_cum = np.concatenate([[0], np.cumsum(interventions, dtype=np.int64)])

@@ -196,6 +196,29 @@ def test_takeover_cuts_in_a_truncated_episode_with_two_takeovers():
     assert [j for j, w in ws.items() if w.has_intervention] == [5, 6, 7, 15]
 
 
+def test_a_cut_off_episode_ends_its_attempt_worthless_when_truncation_ends_it():
+    ep = make_episode("stall", 25, terminated=False)  # the time limit cuts it at step 25, nothing earned
+    bootstrapped = episode_windows(ep, H)
+    assert len(bootstrapped) == 25 - H + 1 and bootstrapped[-1].bootstrap == 1.0  # the default: s_25 bootstraps
+    ws = {w.obs_key[1]: w for w in episode_windows(ep, H, truncation_ends_attempt=True)}
+    assert sorted(ws) == list(range(25))  # cut like a terminated episode: no window is dropped
+    for j in range(25 - H, 25):  # every window that reaches the cut ends there, worthless
+        w = ws[j]
+        assert w.next_obs_key == ("stall", 25) and w.bootstrap == 0.0 and w.ret == 0.0 and w.mc_return == 0.0
+        np.testing.assert_array_equal(w.actions[: 25 - j], ep.actions[j:25])
+        np.testing.assert_array_equal(w.actions[25 - j :], np.repeat(ep.actions[24:25], H - (25 - j), axis=0))
+    assert ws[25 - H - 1].bootstrap == 1.0 and ws[25 - H - 1].next_obs_key == ("stall", 25 - 1)
+    # A terminated episode is cut so already; the replay buffers take the setting from their config.
+    ended = make_episode("ended", 25, terminated=True, success=True)
+    def ends(windows):
+        return [(w.next_obs_key, w.bootstrap, w.ret, w.mc_return) for w in windows]
+
+    assert ends(episode_windows(ended, H, truncation_ends_attempt=True)) == ends(episode_windows(ended, H))
+    config = ReplayConfig(horizon=H, truncation_ends_attempt=True)
+    rb = ReplayBuffers(config, num_views=V, max_proposals=K, num_patches=P)
+    assert rb.add_online_episode(ep) == 25 and buffers().add_online_episode(ep) == 25 - H + 1
+
+
 def test_takeover_steps_are_the_starts_of_each_intervention():
     h = np.zeros(12, bool)
     h[[0, 1, 5, 6, 9]] = True
