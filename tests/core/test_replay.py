@@ -210,6 +210,7 @@ def test_a_cut_off_episode_ends_its_attempt_worthless_when_truncation_ends_it():
     assert ws[25 - H - 1].bootstrap == 1.0 and ws[25 - H - 1].next_obs_key == ("stall", 25 - 1)
     # A terminated episode is cut so already; the replay buffers take the setting from their config.
     ended = make_episode("ended", 25, terminated=True, success=True)
+
     def ends(windows):
         return [(w.next_obs_key, w.bootstrap, w.ret, w.mc_return) for w in windows]
 
