@@ -277,9 +277,7 @@ class LearnerProcess:
         while unreadable < MAX_UNREADABLE_EVENTS:
             try:
                 event = events.get(timeout=wait) if wait > 0 else events.get_nowait()
-            except queue.Empty:
-                return
-            except (EOFError, ValueError):  # the queue itself is closed or broken
+            except (queue.Empty, EOFError, ValueError):  # nothing waiting, or the queue is closed or broken
                 return
             except OSError:
                 wait, unreadable = 0.0, unreadable + 1

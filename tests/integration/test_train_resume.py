@@ -275,4 +275,4 @@ def test_a_learner_killed_mid_run_is_restarted_with_nothing_lost_or_doubled(tiny
     stats = link.stats()
     assert stats["episodes"] == len(records), (stats, link.last_error)
     assert stats["replay/online"] == rebuilt.num_online, (stats, link.last_error)
-    assert link.stats()["replay/frames"] == len(rebuilt.frames)
+    assert stats["replay/frames"] == len(rebuilt.frames)
