@@ -215,6 +215,10 @@ class LearnerConfig:
     q_gate_min_auc: float = 0.75
     q_gate_windows: int = 256
     q_gate_min_windows: int = 64
+    # Not the paper (False: every held-out window): the gate's figures read only the windows of the policy's
+    # own attempts (no person's step inside), so telling a person's driving from the policy's, which a
+    # critic can do from the state alone, does not open the gate: the actor's Q term acts on policy states.
+    q_gate_policy_windows: bool = False
 
 
 @dataclass(frozen=True)

@@ -298,9 +298,12 @@ class Learner:
         """How the critics rank the held-out windows: (Pearson correlation of Q with the Monte-Carlo return,
         AUC of Q for the windows whose return is positive, number of windows used). At most
         `q_gate_windows`, evenly spaced over the held-out slice; NaN figures below `q_gate_min_windows`
-        windows or (AUC) without both classes. Q is the critics' mean at the window's own chunk."""
+        windows or (AUC) without both classes. Q is the critics' mean at the window's own chunk. With
+        `q_gate_policy_windows` only the windows with no person's step in them count."""
         lcfg = self.cfg.learner
         windows = self.buffers.heldout.windows()
+        if lcfg.q_gate_policy_windows:
+            windows = [w for w in windows if not w.has_intervention]
         if len(windows) < max(lcfg.q_gate_min_windows, 2):
             return float("nan"), float("nan"), len(windows)
         idx = np.unique(np.linspace(0, len(windows) - 1, min(lcfg.q_gate_windows, len(windows))).round().astype(int))

@@ -234,6 +234,29 @@ def test_rank_figures_read_the_heldout_windows():
     assert stats.metrics["critic/rank_windows"] == n and "critic/rank_auc" in stats.metrics
 
 
+@pytest.mark.parametrize("policy_only", [False, True])
+def test_rank_figures_can_leave_the_persons_windows_out(monkeypatch, policy_only):
+    import graft_core.learner as learner_module
+
+    cfg = _tiny_stable(q_gate_min_windows=4, q_gate_policy_windows=policy_only)
+    cfg = dataclasses.replace(cfg, replay=dataclasses.replace(cfg.replay, holdout_every=3))
+    learner = _learner(cfg, online_episodes=8)  # every episode has a person's steps 2-5
+    held = learner.buffers.heldout.windows()
+    own = [w for w in held if not w.has_intervention]
+    assert 0 < len(own) < len(held)
+    ranked = []
+    real_make_batch = learner_module.make_batch
+
+    def recording_make_batch(buffers, windows, from_demo):
+        ranked.extend(windows)
+        return real_make_batch(buffers, windows, from_demo)
+
+    monkeypatch.setattr(learner_module, "make_batch", recording_make_batch)
+    _, _, n = learner.rank_figures()
+    assert n == len(ranked) == min(cfg.learner.q_gate_windows, len(own if policy_only else held))
+    assert any(w.has_intervention for w in ranked) is not policy_only
+
+
 def test_gate_holds_the_q_term_off_until_the_critics_rank(monkeypatch):
     cfg = _tiny_stable(critic_warmup=0, q_gate_min_corr=0.5, q_gate_min_auc=0.75)
     gated = _learner(cfg)
