@@ -127,6 +127,10 @@ class LabTask(gym.Env):
     def on_gripper_command(self, command: float) -> None:
         """Pipette tasks read the gripper channel as the plunger."""
 
+    def tool_reading(self, arm: ArmState) -> float:
+        """The state's last entry: the jaw opening in m (an electronic pipette reports its volume instead)."""
+        return arm.gripper_opening
+
     def update(self) -> None:
         """Called after each control step's physics: record events, latch, move liquid."""
 
@@ -371,7 +375,7 @@ class LabTask(gym.Env):
         else:
             shape = (self.config.image_size, self.config.image_size, 3)
             images = {view: np.zeros(shape, np.uint8) for view in rendering.VIEWS}
-        state = np.concatenate([arm.tcp_pos_world, arm.tcp_quat_wxyz, [arm.gripper_opening]]).astype(np.float32)
+        state = np.concatenate([arm.tcp_pos_world, arm.tcp_quat_wxyz, [self.tool_reading(arm)]]).astype(np.float32)
         return {"images": images, "instruction": self.instruction, "state": state}
 
     def _info(self, arm: ArmState, clipped: bool) -> dict:

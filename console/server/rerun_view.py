@@ -49,7 +49,7 @@ def episode_to_rrd(mcap_path: Path, rrd_path: Path) -> Path:
         w, x, y, z = (float(v) for v in state[3:7])
         pose = rr.Transform3D(translation=state[:3], quaternion=rr.Quaternion(xyzw=[x, y, z, w]))
         rec.log("world/ee", pose, rr.TransformAxes3D(0.05))  # the end-effector frame, drawn as axes
-        rec.log("state/gripper_opening", rr.Scalars(float(state[7])))
+        rec.log("state/tool_reading", rr.Scalars(float(state[7])))  # jaw opening (m) or pipette volume (mL)
         if t < len(record.actions):
             for i, name in enumerate(("dx", "dy", "dz", "rx", "ry", "rz", "gripper")):
                 rec.log(f"action/{name}", rr.Scalars(float(record.actions[t, i])))

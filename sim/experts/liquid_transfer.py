@@ -22,7 +22,7 @@ class LiquidTransferExpert(ScriptedExpert):
 
     def plan(self) -> np.ndarray:
         env = self.env
-        hold = 1.0 - 2.0 * env.plunger  # keeps the plunger where it is
+        hold = 0.0  # neither button: the plunger stays where it is
         if env.tip_ul > 0 and env.tip_ul + env.target_ul >= SUCCESS_UL:
             target = env.target_center()
             if env.well_index() == 1 and env.tip_end()[2] < PLATE_HEIGHT - 0.004:

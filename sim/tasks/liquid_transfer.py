@@ -6,9 +6,11 @@ import numpy as np
 
 from sim.base_task import LabTask
 from sim.mjcf import geom, plate_with_holes
+from sim.robot import ArmState
 
 STROKE_UL = 100.0  # a full plunger stroke moves this volume
 PLUNGER_SPEED = 0.25  # fraction of the stroke per control step: a stroke takes 4 steps (the tip must stay put)
+BUTTON = 0.5  # the gripper channel past -0.5 holds the dispense button down, past +0.5 the aspirate button
 SUCCESS_UL = 95.0
 RESERVOIR_HALF = 0.008  # 16 mm square reservoir
 RESERVOIR_HEIGHT = 0.035
@@ -29,8 +31,12 @@ def _level(volume_ul: float, area: float) -> float:
 class LiquidTransfer(LabTask):
     """Move 100 uL from the reservoir into the orange-floored well with the tipped pipette the robot holds.
 
-    The gripper channel drives the plunger: -1 presses it fully, +1 releases it (a stroke is 100 uL, 4 steps).
-    Releasing with the tip end at least 1 mm below the surface draws liquid; releasing in air draws air.
+    The pipette is electronic: the gripper channel holds its buttons. Below -0.5 the plunger goes down (the
+    dispense button), above +0.5 it comes up (aspirate), in between it stays where it is; a full stroke is
+    100 uL in 4 steps. The robot's state reports the pipette's aspirated volume, as such a pipette's display
+    does, in place of the jaw opening (`tool_reading`: mL, so 0.1 for a full tip; the jaw holds the barrel
+    and never moves on this task). Coming up with the tip end at least 1 mm below the surface draws liquid;
+    coming up in air draws air.
     Pressing expels the tip's liquid into whichever container the tip end is inside, else onto the table.
     Success: the target well holds at least 95 uL. Tolerance: the 4 mm tip only enters the 7 mm well with its
     axis within 1.5 mm of the well's (the walls stop it otherwise) and must be 2 mm below the rim to dispense;
@@ -41,6 +47,10 @@ class LiquidTransfer(LabTask):
     """
 
     name = "liquid_transfer"
+    # 2: the plunger is driven by buttons (held, pressed, released) rather than positioned by the gripper
+    # channel, the state's last entry is the tip's volume (the action no longer depends on unseen state), and
+    # in_trouble() counts a run of consecutive wall-contact steps, not every contact step of the episode.
+    version = 2
     short_name = "PL"
     snapshot_steps = 24
     expert = "sim.experts.liquid_transfer:LiquidTransferExpert"
@@ -164,10 +174,14 @@ class LiquidTransfer(LabTask):
                 return index
         return None
 
+    def tool_reading(self, arm: ArmState) -> float:
+        """The aspirated volume in mL (the pipette's display), where the gripper tasks report the jaw opening."""
+        return self.tip_ul / 1000.0
+
     # ----- task logic --------------------------------------------------------------------------------------
     def on_gripper_command(self, command: float) -> None:
-        wanted = (1.0 - command) / 2.0
-        new = self.plunger + float(np.clip(wanted - self.plunger, -PLUNGER_SPEED, PLUNGER_SPEED))
+        direction = float(command < -BUTTON) - float(command > BUTTON)  # +1 down (dispense), -1 up (aspirate)
+        new = float(np.clip(self.plunger + direction * PLUNGER_SPEED, 0.0, 1.0))
         stroke_ul = (new - self.plunger) * STROKE_UL
         self.plunger = new
         if stroke_ul < 0 and self.tip_submerged():
@@ -196,8 +210,10 @@ class LiquidTransfer(LabTask):
         if self.touching(self.tip_geoms, self.table_geoms):
             self.record_event("low-height contact")
         if self.touching(self.tip_geoms, self.container_geoms):
-            self.wall_steps += 1
+            self.wall_steps += 1  # a run of consecutive contact steps: a brush of a rim is no trouble
             self.record_event("collision")
+        else:
+            self.wall_steps = 0
         self._update_visuals()
 
     def _update_visuals(self) -> None:

@@ -145,7 +145,7 @@ def test_episode_opens_in_rerun_with_cameras_pose_and_scalars(console, browser, 
         assert "Image" in entities.get(f"/camera/{view}", set()), (view, entities)
     assert {"Transform3D", "TransformAxes3D"} <= entities.get("/world/ee", set()), entities
     assert "LineStrips3D" in entities.get("/world/tcp_path", set()), entities
-    scalars = ["/intervention", "/reward", "/state/gripper_opening"]
+    scalars = ["/intervention", "/reward", "/state/tool_reading"]
     scalars += [f"/action/{a}" for a in ("dx", "dy", "dz", "rx", "ry", "rz", "gripper")]
     for scalar in scalars:
         assert "Scalars" in entities.get(scalar, set()), (scalar, entities)

@@ -293,3 +293,50 @@ def test_late_leaves_the_expert_its_margin(name: str) -> None:
     env.terminal_failure = "collision"
     assert env.trouble_reason() == "terminal"  # the irreversible failure names it first
     assert 0 < env.takeover_margin_steps < env.max_steps / 2  # the policy keeps most of the episode
+
+
+def _hold_still(command: float) -> np.ndarray:
+    return np.array([0, 0, 0, 0, 0, 0, command], dtype=np.float32)
+
+
+def test_liquid_transfer_plunger_moves_only_while_a_button_is_held() -> None:
+    from sim.tasks.liquid_transfer import PLUNGER_SPEED
+
+    env = sim.make("liquid_transfer", render=False)
+    env.reset(seed=0)
+    for command in (0.0, 0.45, -0.45, 0.3):  # a blurred command between the buttons moves nothing
+        env.step(_hold_still(command))
+        assert env.plunger == 0.0
+    for expected in (1, 2, 3, 4, 4):  # the dispense button: a quarter stroke a step, down to the stop
+        env.step(_hold_still(-0.6))
+        assert env.plunger == pytest.approx(min(expected * PLUNGER_SPEED, 1.0))
+    env.step(_hold_still(-0.2))
+    assert env.plunger == 1.0  # released buttons leave it pressed
+    env.step(_hold_still(0.7))
+    assert env.plunger == pytest.approx(1.0 - PLUNGER_SPEED)  # the aspirate button brings it up
+    assert env.tip_ul == 0.0  # in air: air, not liquid
+
+
+def test_state_ends_with_the_tool_reading() -> None:
+    pipette = sim.make("liquid_transfer", render=False)
+    obs, _ = pipette.reset(seed=0)
+    assert obs["state"][7] == 0.0  # an empty tip
+    pipette.tip_ul = 42.0
+    obs, *_ = pipette.step(_hold_still(0.0))
+    assert obs["state"][7] == pytest.approx(0.042)  # the aspirated volume in mL
+    gripper = sim.make("petri_dish_delid", render=False)
+    obs, _ = gripper.reset(seed=0)
+    assert obs["state"][7] == pytest.approx(gripper.arm_state().gripper_opening)  # the jaw opening in m
+
+
+def test_liquid_transfer_trouble_is_a_run_of_wall_contacts(monkeypatch) -> None:
+    env = sim.make("liquid_transfer", render=False)
+    env.reset(seed=0)
+    walls = {"touching": False}
+    monkeypatch.setattr(env, "touching", lambda a, b: walls["touching"] and b is env.container_geoms)
+    for touching in [True] * 5 + [False] + [True] * 5:  # brushes of a rim, eleven steps in all
+        walls["touching"] = touching
+        env.update()
+        assert not env.in_trouble()
+    env.update()  # a sixth contact step in a row
+    assert env.in_trouble() and env.events == ["collision"]
