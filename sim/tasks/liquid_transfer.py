@@ -10,7 +10,7 @@ from sim.robot import ArmState
 
 STROKE_UL = 100.0  # a full plunger stroke moves this volume
 PLUNGER_SPEED = 0.25  # fraction of the stroke per control step: a stroke takes 4 steps (the tip must stay put)
-BUTTON = 0.5  # the gripper channel past -0.5 holds the dispense button down, past +0.5 the aspirate button
+BUTTON = 0.5  # the gripper channel past -0.5 presses the dispense button, past +0.5 the aspirate button
 SUCCESS_UL = 95.0
 RESERVOIR_HALF = 0.008  # 16 mm square reservoir
 RESERVOIR_HEIGHT = 0.035
@@ -31,12 +31,13 @@ def _level(volume_ul: float, area: float) -> float:
 class LiquidTransfer(LabTask):
     """Move 100 uL from the reservoir into the orange-floored well with the tipped pipette the robot holds.
 
-    The pipette is electronic: the gripper channel holds its buttons. Below -0.5 the plunger goes down (the
-    dispense button), above +0.5 it comes up (aspirate), in between it stays where it is; a full stroke is
-    100 uL in 4 steps. The robot's state reports the pipette's aspirated volume, as such a pipette's display
-    does, in place of the jaw opening (`tool_reading`: mL, so 0.1 for a full tip; the jaw holds the barrel
-    and never moves on this task). Coming up with the tip end at least 1 mm below the surface draws liquid;
-    coming up in air draws air.
+    The pipette is electronic, set to 100 uL, and the gripper channel presses its buttons: below -0.5 the
+    dispense button, above +0.5 the aspirate button, in between neither. A press starts the motor's full
+    stroke (4 steps, 100 uL), which runs to its stop whatever the channel does meanwhile; the plunger starts
+    down, ready to aspirate. The robot's state reports the pipette's aspirated volume, as such a pipette's
+    display does, in place of the jaw opening (`tool_reading`: mL, so 0.1 for a full tip; the jaw holds the
+    barrel and never moves on this task). The plunger coming up with the tip end at least 1 mm below the
+    surface draws liquid; in air it draws air.
     Pressing expels the tip's liquid into whichever container the tip end is inside, else onto the table.
     Success: the target well holds at least 95 uL. Tolerance: the 4 mm tip only enters the 7 mm well with its
     axis within 1.5 mm of the well's (the walls stop it otherwise) and must be 2 mm below the rim to dispense;
@@ -47,9 +48,9 @@ class LiquidTransfer(LabTask):
     """
 
     name = "liquid_transfer"
-    # 2: the plunger is driven by buttons (held, pressed, released) rather than positioned by the gripper
-    # channel, the state's last entry is the tip's volume (the action no longer depends on unseen state), and
-    # in_trouble() counts a run of consecutive wall-contact steps, not every contact step of the episode.
+    # 2: buttons start the plunger's motor strokes where the gripper channel used to position it (any
+    # command short of +1 dispensed), the state's last entry is the tip's volume (the action no longer
+    # depends on unseen state), and in_trouble() counts a run of wall-contact steps, not every one.
     version = 2
     short_name = "PL"
     snapshot_steps = 24
@@ -136,7 +137,8 @@ class LiquidTransfer(LabTask):
         self.target_ul = 0.0
         self.wrong_ul = 0.0
         self.spilled_ul = 0.0
-        self.plunger = 0.0  # 0 released, 1 pressed
+        self.plunger = 1.0  # 0 up, 1 down: an electronic pipette stands ready to aspirate
+        self.stroke = 0.0  # the motor's direction while a stroke runs: +1 down (dispense), -1 up (aspirate)
         self.wall_steps = 0
         self._update_visuals()
 
@@ -180,8 +182,13 @@ class LiquidTransfer(LabTask):
 
     # ----- task logic --------------------------------------------------------------------------------------
     def on_gripper_command(self, command: float) -> None:
-        direction = float(command < -BUTTON) - float(command > BUTTON)  # +1 down (dispense), -1 up (aspirate)
-        new = float(np.clip(self.plunger + direction * PLUNGER_SPEED, 0.0, 1.0))
+        if self.stroke == 0.0:  # a button starts a stroke towards the stop it is not at
+            self.stroke = float(command < -BUTTON and self.plunger < 1.0) - float(
+                command > BUTTON and self.plunger > 0.0
+            )
+        new = float(np.clip(self.plunger + self.stroke * PLUNGER_SPEED, 0.0, 1.0))
+        if new in (0.0, 1.0):
+            self.stroke = 0.0  # at the stop: the motor is done
         stroke_ul = (new - self.plunger) * STROKE_UL
         self.plunger = new
         if stroke_ul < 0 and self.tip_submerged():

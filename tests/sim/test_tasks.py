@@ -299,22 +299,23 @@ def _hold_still(command: float) -> np.ndarray:
     return np.array([0, 0, 0, 0, 0, 0, command], dtype=np.float32)
 
 
-def test_liquid_transfer_plunger_moves_only_while_a_button_is_held() -> None:
+def test_liquid_transfer_buttons_start_full_motor_strokes() -> None:
     from sim.tasks.liquid_transfer import PLUNGER_SPEED
 
     env = sim.make("liquid_transfer", render=False)
     env.reset(seed=0)
-    for command in (0.0, 0.45, -0.45, 0.3):  # a blurred command between the buttons moves nothing
+    assert env.plunger == 1.0  # down: ready to aspirate
+    for command in (0.0, 0.45, -0.45, -1.0):  # between the buttons, or the dispense button at its stop
         env.step(_hold_still(command))
-        assert env.plunger == 0.0
-    for expected in (1, 2, 3, 4, 4):  # the dispense button: a quarter stroke a step, down to the stop
-        env.step(_hold_still(-0.6))
-        assert env.plunger == pytest.approx(min(expected * PLUNGER_SPEED, 1.0))
-    env.step(_hold_still(-0.2))
-    assert env.plunger == 1.0  # released buttons leave it pressed
-    env.step(_hold_still(0.7))
-    assert env.plunger == pytest.approx(1.0 - PLUNGER_SPEED)  # the aspirate button brings it up
+        assert env.plunger == 1.0
+    env.step(_hold_still(0.6))  # one press of the aspirate button ...
+    for expected in (3, 2, 1, 0, 0):  # ... runs the stroke to its stop whatever the channel says meanwhile
+        assert env.plunger == pytest.approx(expected * PLUNGER_SPEED)
+        env.step(_hold_still(-1.0 if expected == 2 else 0.0))
     assert env.tip_ul == 0.0  # in air: air, not liquid
+    assert env.plunger == 0.0  # the dispense press during the stroke was ignored
+    env.step(_hold_still(-0.6))
+    assert env.plunger == pytest.approx(PLUNGER_SPEED)  # pressed now, it starts the way down
 
 
 def test_state_ends_with_the_tool_reading() -> None:
