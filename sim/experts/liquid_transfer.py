@@ -15,6 +15,9 @@ from sim.tasks.liquid_transfer import (
 
 CLEARANCE = 0.015  # m the tip end travels above the rims
 ALIGN = 0.0006  # m of axis error allowed before going down into a container
+# Steps the tip end stays put, submerged or in the well, before a button is pressed: at least a chunk's
+# length, so that no chunk that starts before the tip is in place holds a press a clone could fire early.
+DWELL = 10
 
 
 class LiquidTransferExpert(ScriptedExpert):
@@ -23,17 +26,20 @@ class LiquidTransferExpert(ScriptedExpert):
     def plan(self) -> np.ndarray:
         env = self.env
         hold = 0.0  # neither button: the plunger stays where it is
-        if env.tip_ul > 0 and env.tip_ul + env.target_ul >= SUCCESS_UL:
-            target = env.target_center()
-            if env.well_index() == 1 and env.tip_end()[2] < PLATE_HEIGHT - 0.004:
-                return self.move(env.target_pos, CLOSE)
-            return self._enter(target, PLATE_HEIGHT, target[2] + 0.006, hold)
         reservoir = env.reservoir_center()
         depth_goal = max(env.surface_z() - 0.005, 0.003)
+        if env.tip_ul > 0 and env.tip_ul + env.target_ul >= SUCCESS_UL:
+            if env.tip_submerged() and env.settled_steps < 2 * DWELL:  # the stroke done, wait before withdrawing
+                return self.move(np.array([*reservoir[:2], depth_goal]), hold, speed=0.3)
+            target = env.target_center()
+            if env.well_index() == 1 and env.tip_end()[2] < PLATE_HEIGHT - 0.004:
+                return self.move(env.target_pos, CLOSE if env.settled_steps >= DWELL else hold)
+            return self._enter(target, PLATE_HEIGHT, target[2] + 0.006, hold)
         if env.tip_submerged():
             # Release only when a full stroke can still come in; otherwise press first (expels into the reservoir).
             refill = env.tip_ul + env.plunger * STROKE_UL >= SUCCESS_UL
-            return self.move(np.array([*reservoir[:2], depth_goal]), OPEN if refill else CLOSE, speed=0.3)
+            press = (OPEN if refill else CLOSE) if env.settled_steps >= DWELL else hold
+            return self.move(np.array([*reservoir[:2], depth_goal]), press, speed=0.3)
         return self._enter(reservoir, RESERVOIR_HEIGHT, depth_goal, hold)
 
     def _enter(self, center: np.ndarray, rim: float, depth_goal: float, hold: float) -> np.ndarray:

@@ -50,15 +50,16 @@ class LiquidTransfer(LabTask):
     name = "liquid_transfer"
     # 2: buttons start the plunger's motor strokes where the gripper channel used to position it (any
     # command short of +1 dispensed), the state's last entry is the tip's volume (the action no longer
-    # depends on unseen state), and in_trouble() counts a run of wall-contact steps, not every one.
+    # depends on unseen state), in_trouble() counts a run of wall-contact steps, not every one, and the
+    # episode is longer for the expert's dwells (sim/experts/liquid_transfer.py).
     version = 2
     short_name = "PL"
     snapshot_steps = 24
     expert = "sim.experts.liquid_transfer:LiquidTransferExpert"
     instruction = "Transfer 100 uL of liquid from the reservoir into the marked well."
     tool = "pipette_tip"
-    default_max_steps = 200
-    takeover_margin_steps = 95  # about 1.5x the expert's mean length
+    default_max_steps = 280  # version 1: 200, before the expert's dwells (its mean episode 69 -> 92 steps)
+    takeover_margin_steps = 135  # about 1.5x the expert's mean length
     workspace_z_min = 0.002
     side_camera_pos = np.array([0.62, -0.20, 0.30])
     side_camera_target = np.array([0.445, -0.005, 0.0])
@@ -138,6 +139,7 @@ class LiquidTransfer(LabTask):
         self.wrong_ul = 0.0
         self.spilled_ul = 0.0
         self.plunger = 1.0  # 0 up, 1 down: an electronic pipette stands ready to aspirate
+        self.settled_steps = 0  # consecutive steps the tip end has stayed submerged or inside the target well
         self.stroke = 0.0  # the motor's direction while a stroke runs: +1 down (dispense), -1 up (aspirate)
         self.wall_steps = 0
         self._update_visuals()
@@ -221,6 +223,8 @@ class LiquidTransfer(LabTask):
             self.record_event("collision")
         else:
             self.wall_steps = 0
+        settled = self.tip_submerged() or self.well_index() == 1
+        self.settled_steps = self.settled_steps + 1 if settled else 0
         self._update_visuals()
 
     def _update_visuals(self) -> None:

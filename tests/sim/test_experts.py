@@ -106,3 +106,25 @@ def test_expert_taking_over_when_late_still_finishes(name: str) -> None:
         assert took_over_at and took_over_at[0] <= env.max_steps - env.takeover_margin_steps
         successes += bool(info["success"])
     assert successes >= 2, successes
+
+
+def test_liquid_expert_presses_only_after_dwelling_in_place() -> None:
+    """A button press, and the withdrawal after aspirating, come a chunk's length after the tip is in place."""
+    from sim.experts.liquid_transfer import DWELL
+
+    env = sim.make("liquid_transfer", render=False)
+    expert = sim.make_expert(env, noise=0.3, seed=0)
+    obs, _ = env.reset(seed=0)
+    presses, withdrawn_after = [], None
+    for _ in range(env.max_steps):
+        settled, idle, submerged_full = env.settled_steps, env.stroke == 0.0, env.tip_submerged() and env.tip_ul > 0
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if idle and env.stroke != 0.0:
+            presses.append(settled)
+        if submerged_full and not env.tip_submerged() and withdrawn_after is None:
+            withdrawn_after = settled
+        if terminated or truncated:
+            break
+    assert info["success"]
+    assert len(presses) == 2 and min(presses) >= DWELL  # aspirate, then dispense
+    assert withdrawn_after is not None and withdrawn_after >= 2 * DWELL - 1
