@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import sim
 from console.bench.success import (
     SETTINGS_FILE,
     SuccessBenchConfig,
@@ -49,6 +50,7 @@ def _cell(method, task, seed, final10, eval_rate, share=0.2, chance=0.1, updates
         "time_compression": 8.0,
         "catch_up_s": 1.0,
         "eval_episodes": 50,
+        "task_version": sim.TASKS[task].version,
     }
 
 
@@ -320,12 +322,11 @@ def test_an_interrupted_cell_resumes_only_under_the_budget_sim_speed_and_pacing_
 
 
 def test_a_cell_from_an_earlier_version_of_its_task_is_refused(tmp_path):
-    import sim
-
     assert sim.TASKS["centrifuge_tube_load"].version == 2  # its simulated human's cue changed
     cfg = SuccessBenchConfig(out_dir=tmp_path)
     folder = _cell_folder(cfg, "centrifuge_tube_load", "graft")
     cell = _recorded_cell(cfg, "graft", "centrifuge_tube_load")
+    del cell["task_version"]
     (folder / "cell.json").write_text(json.dumps(cell))  # made before tasks had versions: version 1
     with pytest.raises(RuntimeError, match=r"task_version 1 \(now 2\)"):
         run_cell(cfg, "centrifuge_tube_load", "graft", 0, progress=False)
