@@ -1,4 +1,4 @@
-"""Scripted expert for liquid transfer: press the plunger in the reservoir, release submerged, dispense in the well."""
+"""Scripted expert for liquid transfer: aspirate in the reservoir, dispense in the well, each after a dwell."""
 
 from __future__ import annotations
 
