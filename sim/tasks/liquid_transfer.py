@@ -185,9 +185,10 @@ class LiquidTransfer(LabTask):
     # ----- task logic --------------------------------------------------------------------------------------
     def on_gripper_command(self, command: float) -> None:
         if self.stroke == 0.0:  # a button starts a stroke towards the stop it is not at
-            self.stroke = float(command < -BUTTON and self.plunger < 1.0) - float(
-                command > BUTTON and self.plunger > 0.0
-            )
+            if command < -BUTTON and self.plunger < 1.0:
+                self.stroke = 1.0
+            elif command > BUTTON and self.plunger > 0.0:
+                self.stroke = -1.0
         new = float(np.clip(self.plunger + self.stroke * PLUNGER_SPEED, 0.0, 1.0))
         if new in (0.0, 1.0):
             self.stroke = 0.0  # at the stop: the motor is done
