@@ -9,6 +9,7 @@ import pytest
 from console.cli import main
 
 
+@pytest.mark.slow  # simulation rollouts: 1-3 s of the fast tier's minute
 def test_a_clone_is_trained_on_the_demonstrations_and_scored_on_every_episode(tmp_path, capsys):
     out = tmp_path / "clone.json"
     args = ["bench", "clone", "--task", "liquid_transfer", "--demos", "2", "--episodes", "1", "--steps", "30"]

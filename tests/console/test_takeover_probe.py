@@ -29,6 +29,7 @@ def test_summary_counts_successes_that_would_be_taken_over():
     assert one["longest_trouble_in_successes"] == [2, 0]
 
 
+@pytest.mark.slow  # simulation rollouts: 1-3 s of the fast tier's minute
 def test_the_scripted_expert_is_never_taken_over_on_the_centrifuge():
     watched = watch_expert_takeovers("centrifuge_tube_load", episodes=2, noise=0.1)
     assert watched.succeeded == [True, True]
