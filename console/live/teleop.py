@@ -29,6 +29,7 @@ from sim.rotations import rotation_error
 
 GOAL_DEADBAND_M = 0.0005  # closer than this, the arm holds instead of dithering around the goal
 GOAL_DEADBAND_RAD = 0.005
+GOAL_RANGE_M = 10.0  # a goal position's coordinates lie within this of the world origin (the arm reaches about 1 m)
 MAX_LEASE_S = 600.0
 
 
@@ -120,12 +121,16 @@ class Teleop:
         pos = np.asarray(pos, dtype=np.float64)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValueError(f"a goal position is 3 finite numbers, got shape {pos.shape}")
+        if np.max(np.abs(pos)) > GOAL_RANGE_M:
+            raise ValueError(f"a goal position's coordinates lie within +-{GOAL_RANGE_M:g} m, got {pos.tolist()}")
         if quat_wxyz is not None:
             quat_wxyz = np.asarray(quat_wxyz, dtype=np.float64)
-            norm = np.linalg.norm(quat_wxyz) if quat_wxyz.shape == (4,) else 0.0
-            if not np.isfinite(norm) or norm < 1e-6:
+            # The norm taken after scaling by the largest component, so a huge finite quaternion cannot overflow it.
+            largest = np.max(np.abs(quat_wxyz)) if quat_wxyz.shape == (4,) else 0.0
+            if not np.isfinite(largest) or largest == 0.0 or largest * np.linalg.norm(quat_wxyz / largest) < 1e-6:
                 raise ValueError("a goal orientation is a non-zero quaternion w, x, y, z")
-            quat_wxyz = quat_wxyz / norm
+            quat_wxyz = quat_wxyz / largest
+            quat_wxyz = quat_wxyz / np.linalg.norm(quat_wxyz)
         with self._lock:
             self._check_owner(owner)
             self._goal = (pos, quat_wxyz)

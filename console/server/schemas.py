@@ -15,6 +15,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 
 import sim
 from console.live.run_manager import MAX_BUDGET_MIN, RUN_NAME
+from console.live.teleop import GOAL_RANGE_M
 from console.run.factory import DEFAULT_TASK
 from console.server.episodes import KINDS
 from graft_core.config import METHODS
@@ -25,6 +26,7 @@ RunName = Annotated[str, Path(pattern=RUN_NAME.pattern, description="a run folde
 EpisodeKind = Annotated[str, Path(description="episodes or demos", json_schema_extra={"enum": list(KINDS)})]
 
 UNIT = {"minimum": -1.0, "maximum": 1.0}  # documented; the server's own check answers 422 outside it
+GOAL_RANGE = {"minimum": -GOAL_RANGE_M, "maximum": GOAL_RANGE_M}  # the same for a goal's coordinates
 
 
 def _json_number(value: Any) -> Any:
@@ -107,7 +109,9 @@ class TakeOverBody(BaseModel):
 class GoalBody(BaseModel):
     model_config = ConfigDict(strict=True)
 
-    position: list[float] = Field(..., min_length=3, max_length=3, description="TCP goal in the world frame, m")
+    position: list[Annotated[float, Field(json_schema_extra=GOAL_RANGE)]] = Field(
+        ..., min_length=3, max_length=3, description="TCP goal in the world frame, m"
+    )
     wxyz: list[float] | None = Field(
         None, min_length=4, max_length=4, description="goal orientation quaternion (non-zero; normalised here)"
     )

@@ -113,6 +113,8 @@ def test_bad_goal_and_gripper(live):
             "/api/control/goal", json={"position": [0.4, 0, 0.2], "wxyz": [0, 0, 0, 0]}, headers=ALICE
         )
         assert response.status_code == 422 and "quaternion" in detail(response)
+        response = client.post("/api/control/goal", json={"position": [1e200, 0, 0.2]}, headers=ALICE)
+        assert response.status_code == 422 and "within" in detail(response)
         response = client.post("/api/control/gripper", json={"value": 3}, headers=ALICE)
         assert response.status_code == 422 and "[-1, 1]" in detail(response)
     finally:

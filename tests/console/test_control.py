@@ -127,6 +127,20 @@ def test_taking_over_keeps_a_closed_grip_closed(tmp_path):
     assert teleop.action({"state": STATE})[6] == -1.0
 
 
+def test_a_goal_beyond_the_range_is_refused_and_a_huge_quaternion_still_normalises(tmp_path):
+    manager, live, teleop = live_manager(tmp_path)
+    manager.take_over("alice")
+    with pytest.raises(ValueError, match="within"):
+        teleop.set_goal("alice", np.array([1e200, 0.0, 0.2]), None)
+    with np.errstate(all="raise"):  # no overflow on the way: the quaternion is scaled before its norm
+        teleop.set_goal("alice", STATE[:3], np.array([1e200, 0.0, 0.0, 1e200]))
+    unit = np.array([1.0, 0.0, 0.0, 1.0]) / np.sqrt(2.0)
+    assert np.allclose(teleop._goal[1], unit)
+    for tiny in (np.zeros(4), np.full(4, 1e-9), np.array([np.inf, 0.0, 0.0, 0.0])):
+        with pytest.raises(ValueError, match="non-zero quaternion"):
+            teleop.set_goal("alice", STATE[:3], tiny)
+
+
 def test_a_new_episode_holds_its_reset_gripper_while_a_person_drives(tmp_path):
     manager, live, teleop = live_manager(tmp_path)
     closed_grip(live)
