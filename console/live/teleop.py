@@ -127,10 +127,12 @@ class Teleop:
             quat_wxyz = np.asarray(quat_wxyz, dtype=np.float64)
             # The norm taken after scaling by the largest component, so a huge finite quaternion cannot overflow it.
             largest = np.max(np.abs(quat_wxyz)) if quat_wxyz.shape == (4,) else 0.0
-            if not np.isfinite(largest) or largest == 0.0 or largest * np.linalg.norm(quat_wxyz / largest) < 1e-6:
+            usable = np.isfinite(largest) and largest > 0.0
+            scaled = quat_wxyz / largest if usable else quat_wxyz
+            norm = np.linalg.norm(scaled) if usable else 0.0
+            if not usable or largest * norm < 1e-6:
                 raise ValueError("a goal orientation is a non-zero quaternion w, x, y, z")
-            quat_wxyz = quat_wxyz / largest
-            quat_wxyz = quat_wxyz / np.linalg.norm(quat_wxyz)
+            quat_wxyz = scaled / norm
         with self._lock:
             self._check_owner(owner)
             self._goal = (pos, quat_wxyz)
