@@ -39,6 +39,11 @@ class DemoDataset:
     # that many steps after the window's start frame (the episode's last frame if it ends sooner) minus
     # its (x, y) at the start frame. None when the dataset was built without lookahead steps.
     lookahead: Tensor | None = None
+    # (W, G, 2) float32, metres: the planar offset the episode's seed gave each of its task's G randomised
+    # object groups (the layout, constant over an episode; tasks with fewer groups padded with zeros), and
+    # (W, G) bool which slots hold one. None when the dataset was built without layouts.
+    layout: Tensor | None = None
+    layout_mask: Tensor | None = None
 
     @property
     def num_windows(self) -> int:
@@ -48,6 +53,15 @@ class DemoDataset:
         """(S_l, 2) standard deviation of `lookahead` over the windows (floor 1 mm; 1 m for a single
         window): the lookahead objective's units."""
         return self.lookahead.std(dim=0).nan_to_num(1.0).clamp_min(1e-3)
+
+    def layout_scale(self) -> Tensor:
+        """(G, 2) standard deviation of `layout` over the windows that hold each slot (floor 1 mm): the layout
+        objective's units."""
+        weight = self.layout_mask.float()[..., None]  # (W, G, 1)
+        count = weight.sum(0).clamp_min(1.0)  # (G, 1)
+        mean = (self.layout * weight).sum(0) / count
+        variance = ((self.layout - mean).pow(2) * weight).sum(0) / count
+        return variance.sqrt().clamp_min(1e-3)
 
     def batch(self, windows: Tensor) -> tuple[ObsBatch, Tensor]:
         """Observations (B rows) and action chunks (B, H, A) of window indices (B,)."""
@@ -66,6 +80,7 @@ def frames_dataset(
     cfg: PrefixConfig,
     num_episodes: int,
     lookahead: Tensor | None = None,
+    layout: tuple[Tensor, Tensor] | None = None,
 ) -> DemoDataset:
     """Stack frames, each (episode id, observation), with their chunk labels (H, A) into a DemoDataset
     (images must match cfg.image_size; a mismatch names the episode)."""
@@ -89,7 +104,21 @@ def frames_dataset(
         chunks=torch.from_numpy(np.stack(chunks).astype(np.float32)),
         num_episodes=num_episodes,
         lookahead=lookahead,
+        layout=None if layout is None else layout[0],
+        layout_mask=None if layout is None else layout[1],
     )
+
+
+def episode_layout(record: EpisodeRecord) -> list[list[float]]:
+    """The planar offsets (metres) the episode's seed gave its object groups, in the task's group order, as
+    the demonstration recorder keeps them (`info["layout"]`: group -> [dx, dy])."""
+    layout = record.info.get("layout")
+    if not isinstance(layout, dict):
+        raise ValueError(
+            f"episode {record.episode_id!r} records no object layout (recorded before layouts were kept?): "
+            "record the demonstrations again (a new --out) for the layout objective"
+        )
+    return [[float(v) for v in offset] for offset in layout.values()]
 
 
 def demo_dataset(
@@ -98,14 +127,18 @@ def demo_dataset(
     horizon: int,
     expert_labels: bool = False,
     lookahead_steps: Sequence[int] = (),
+    layout: bool = False,
 ) -> DemoDataset:
     """Stack the start frame and chunk of every window of `records` (images must match cfg.image_size);
     `expert_labels`: chunks of the expert's noiseless actions instead of the executed ones;
-    `lookahead_steps`: also where the TCP is that many steps later (`DemoDataset.lookahead`)."""
+    `lookahead_steps`: also where the TCP is that many steps later (`DemoDataset.lookahead`);
+    `layout`: also each window's episode layout (`DemoDataset.layout`; every record must carry one)."""
     if not records:
         raise ValueError("pretraining needs at least one demonstration episode")
-    frames, chunks, lookahead = [], [], []
-    for record in records:
+    layouts = [episode_layout(r) for r in records] if layout else []
+    groups = max((len(x) for x in layouts), default=0)
+    frames, chunks, lookahead, offsets = [], [], [], []
+    for index, record in enumerate(records):
         if expert_labels:
             if record.expert_actions is None:
                 raise ValueError(f"episode {record.episode_id!r} has no expert action labels (not a scripted demo?)")
@@ -118,7 +151,17 @@ def demo_dataset(
             chunks.append(window.actions)
             ahead = [tcp_xy[min(step + k, len(tcp_xy) - 1)] - tcp_xy[step] for k in lookahead_steps]
             lookahead.append(np.asarray(ahead, dtype=np.float32).reshape(len(lookahead_steps), 2))
+            if layout:
+                offsets.append(layouts[index])
     if not chunks:
         raise ValueError(f"no {horizon}-step windows in {len(records)} episodes (all shorter than the horizon?)")
     ahead = torch.from_numpy(np.stack(lookahead)) if lookahead_steps else None
-    return frames_dataset(frames, chunks, cfg, len(records), ahead)
+    slots = None
+    if layout:
+        values = torch.zeros(len(offsets), groups, 2)  # (W, G, 2)
+        mask = torch.zeros(len(offsets), groups, dtype=torch.bool)  # (W, G)
+        for w, episode_offsets in enumerate(offsets):
+            values[w, : len(episode_offsets)] = torch.tensor(episode_offsets, dtype=torch.float32)
+            mask[w, : len(episode_offsets)] = True
+        slots = (values, mask)
+    return frames_dataset(frames, chunks, cfg, len(records), ahead, slots)

@@ -6,6 +6,7 @@ during adaptation):
     L = lambda_flow * L_FM(flow head) + lambda_consistency * L_CT(consistency head)
         + lambda_bc * || f(sigma_max w, sigma_max) - a ||^2   (one-step consistency sample)
         + lambda_lookahead * sum over both experts || lookahead(keypoints, state) - d ||^2   (optional)
+        + lambda_layout * mean over both experts || layout(keypoints, state) - offsets ||^2   (optional)
 
 How each head is initialised for the four methods:
 - the flow head (rl-fm) learns flow matching without anchor tokens, as rl-fm runs without anchors;
@@ -63,6 +64,8 @@ from graft_core.checkpoint import (
 )
 from graft_core.config import ModelConfig
 from graft_core.demos import DemoDataset, demo_dataset
+from graft_core.layout_probe import LayoutProbe
+from graft_core.model.action_expert import ActionExpert
 from graft_core.model.prefix import register_task_instructions
 from graft_core.precision import bf16_autocast_is_fast
 from graft_core.types import EpisodeRecord, ObsBatch
@@ -92,6 +95,10 @@ class PretrainConfig:
     # the TCP will be in the plane ExpertConfig.lookahead_steps ahead, MSE in standardised units. The
     # layout decides that on every window, while the actions show it only on the reach (0: off).
     lambda_lookahead: float = 0.0
+    # Weight of the layout objective (graft_core.layout_probe): both experts' keypoints also predict the
+    # planar offsets the episode gave its object groups, on every frame; needs keypoints and demonstrations
+    # that record their layout (0: off).
+    lambda_layout: float = 0.0
     anchor_prob: float = 0.5  # share of batches on which the consistency head sees anchor tokens
     shift_pixels: int = 4  # random shift augmentation per view, pixels (0: none)
     # Clone the expert's noiseless action at each state (EpisodeRecord.expert_actions, DART) instead of
@@ -153,9 +160,11 @@ def bc_losses(
     cfg: PretrainConfig,
     generator: torch.Generator,
     lookahead: Tensor | None = None,
+    layout: tuple[LayoutProbe, Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """The pretraining objective of one batch; chunks (B, H, A), lookahead (B, S_l, 2) standardised
-    (needed when cfg.lambda_lookahead > 0). The prefix runs with gradients."""
+    (needed when cfg.lambda_lookahead > 0), layout (the probe, targets (B, G, 2) standardised, mask (B, G);
+    needed when cfg.lambda_layout > 0). The prefix runs with gradients."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_prefix and bf16_autocast_is_fast("cpu")):
         prefix = prior.prefix(obs)
     prefix = prefix.to(torch.float32)
@@ -175,7 +184,18 @@ def bc_losses(
         )
         loss = loss + cfg.lambda_lookahead * ahead
         info.update(loss=float(loss.detach()), lookahead=float(ahead.detach()) / 2)
+    if cfg.lambda_layout > 0:
+        if layout is None:
+            raise ValueError("the layout objective needs the layout probe and the windows' layouts")
+        probe, target, mask = layout
+        placed = probe.loss(_experts(prior), prefix, obs.state, target, mask)
+        loss = loss + cfg.lambda_layout * placed
+        info.update(loss=float(loss.detach()), layout=float(placed.detach()))
     return loss, info
+
+
+def _experts(prior: PriorModel) -> dict[str, ActionExpert]:
+    return {"flow": prior.flow_head.expert, "consistency": prior.consistency_head.expert}
 
 
 def train_step(
@@ -185,8 +205,10 @@ def train_step(
     step: int,
     cfg: PretrainConfig,
     generator: torch.Generator,
+    probe: LayoutProbe | None = None,
 ) -> dict[str, float]:
-    """One optimizer step on a random batch of `dataset` (learning rate of `step`); returns its losses."""
+    """One optimizer step on a random batch of `dataset` (learning rate of `step`), the layout `probe`'s
+    weights with the prior's when the layout objective is on; returns its losses."""
     for group in optimizer.param_groups:
         group["lr"] = learning_rate(step, cfg)
     windows = torch.randint(0, dataset.num_windows, (cfg.batch_size,), generator=generator)  # (B,)
@@ -198,12 +220,18 @@ def train_step(
         if dataset.lookahead is None:
             raise ValueError("the lookahead objective needs a dataset built with lookahead_steps")
         lookahead = dataset.lookahead[windows] / dataset.lookahead_scale()  # (B, S_l, 2)
-    loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator, lookahead)
+    layout = None
+    if cfg.lambda_layout > 0:
+        if dataset.layout is None or probe is None:
+            raise ValueError("the layout objective needs a dataset built with layouts and a layout probe")
+        layout = (probe, dataset.layout[windows] / dataset.layout_scale(), dataset.layout_mask[windows])
+    loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator, lookahead, layout)
     if not torch.isfinite(loss):
         raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}: {info}")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(prior.parameters(), cfg.grad_clip))
+    parameters = [*prior.parameters(), *(probe.parameters() if probe is not None else ())]
+    info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(parameters, cfg.grad_clip))
     info["lr"] = optimizer.param_groups[0]["lr"]
     optimizer.step()
     return info
@@ -260,6 +288,7 @@ def _save_resumable(
     loss: float,
     run_meta: dict,
     keep: int,
+    probe: LayoutProbe | None = None,
 ) -> Path:
     root = out_dir / CHECKPOINTS_DIR
     final = root / f"step_{step:07d}"
@@ -267,6 +296,8 @@ def _save_resumable(
     shutil.rmtree(staging, ignore_errors=True)
     save_prior(staging, prior, {**run_meta, "step": step, "loss": loss})
     train_state = {"step": step, "optimizer": optimizer.state_dict(), "generator": generator.get_state()}
+    if probe is not None:  # pretraining-only: not part of the prior
+        train_state["layout_probe"] = probe.state_dict()
     torch.save(train_state, staging / TRAIN_STATE_FILE)
     shutil.rmtree(final, ignore_errors=True)
     staging.rename(final)  # a killed run leaves only *.tmp, which checkpoint_dirs ignores
@@ -293,8 +324,10 @@ def _resume(
     optimizer: torch.optim.Optimizer,
     generator: torch.Generator,
     run_meta: dict,
+    probe: LayoutProbe | None = None,
 ) -> tuple[int, float | None]:
-    """Restore weights, optimizer and generator; returns the step and the loss it was saved at."""
+    """Restore weights, optimizer, generator (and the layout probe); returns the step and the loss it was
+    saved at."""
     state, _, config = read_checkpoint(directory)
     saved = _with_defaults(config.get("meta", {}))
     for key in ("pretrain", "model", "data", "init", "expert_from"):
@@ -310,6 +343,8 @@ def _resume(
         train_state = torch.load(path, weights_only=True)
         optimizer.load_state_dict(train_state["optimizer"])
         generator.set_state(train_state["generator"])
+        if probe is not None:
+            probe.load_state_dict(train_state["layout_probe"])
     except (OSError, RuntimeError, KeyError, ValueError) as err:
         raise CheckpointError(path, f"unreadable training state ({err})") from err
     return int(train_state["step"]), saved.get("loss")
@@ -343,12 +378,18 @@ def pretrain(
     ExpertConfig.layer_style "gemma" at its widths); their input and output projections start fresh."""
     started = time.perf_counter()
     out_dir = Path(out_dir)
-    if cfg.lambda_lookahead > 0 and model_cfg.expert.keypoints < 1:
-        raise ValueError("the lookahead objective needs keypoints (ExpertConfig.keypoints > 0)")
+    for weight, name in ((cfg.lambda_lookahead, "lookahead"), (cfg.lambda_layout, "layout")):
+        if weight > 0 and model_cfg.expert.keypoints < 1:
+            raise ValueError(f"the {name} objective needs keypoints (ExpertConfig.keypoints > 0)")
     torch.set_num_threads(cfg.num_threads)
     model_cfg = prior_config(model_cfg)
     dataset = demo_dataset(
-        records, model_cfg.prefix, model_cfg.expert.horizon, cfg.expert_labels, model_cfg.expert.lookahead_steps
+        records,
+        model_cfg.prefix,
+        model_cfg.expert.horizon,
+        cfg.expert_labels,
+        model_cfg.expert.lookahead_steps,
+        layout=cfg.lambda_layout > 0,
     )
     run_meta = {
         **(meta or {}),
@@ -363,6 +404,10 @@ def pretrain(
     run_meta = json.loads(json.dumps(run_meta))  # as it reads back from the JSON on resume
 
     prior, optimizer, generator = fresh_prior(model_cfg, cfg, dataset)
+    probe = None
+    if cfg.lambda_layout > 0:  # seeded by fresh_prior's manual_seed, after the prior's weights
+        probe = LayoutProbe(_experts(prior), groups=int(dataset.layout.shape[1]))
+        optimizer.add_param_group({"params": list(probe.parameters())})
     if init is not None:
         _load_init(prior, init, model_cfg)
     if expert_from is not None:
@@ -375,19 +420,21 @@ def pretrain(
     step, last_loss = 0, None
     existing = checkpoint_dirs(out_dir)
     if existing:
-        step, last_loss = _resume(existing[-1], prior, optimizer, generator, run_meta)
+        step, last_loss = _resume(existing[-1], prior, optimizer, generator, run_meta, probe)
     resumed_from = step
 
     losses: list[float] = []
     while step < cfg.steps:
-        info = train_step(prior, optimizer, dataset, step, cfg, generator)
+        info = train_step(prior, optimizer, dataset, step, cfg, generator, probe)
         step += 1
         losses.append(info["loss"])
         last_loss = info["loss"]
         if progress is not None:
             progress(step, info)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            _save_resumable(out_dir, prior, optimizer, generator, step, last_loss, run_meta, cfg.keep_checkpoints)
+            _save_resumable(
+                out_dir, prior, optimizer, generator, step, last_loss, run_meta, cfg.keep_checkpoints, probe
+            )
 
     prior.eval()
     seconds = time.perf_counter() - started

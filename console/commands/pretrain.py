@@ -99,6 +99,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="weight of the objective that has the keypoints predict the TCP's planar position ahead (0: off)",
     )
     parser.add_argument(
+        "--layout-weight",
+        type=float,
+        default=0.0,
+        help="weight of the objective that has the keypoints predict where the task's objects were placed (0: off; "
+        "needs --keypoints and demonstrations that record their layout)",
+    )
+    parser.add_argument(
         "--shift-pixels", type=int, default=SHIPPED_SHIFT_PIXELS, help="random-shift augmentation per view, pixels"
     )
     parser.add_argument(
@@ -210,8 +217,10 @@ def run(args: argparse.Namespace) -> int:
     from graft_core.pretrain import pretrain
 
     tasks = resolve_tasks(args.tasks)
-    if args.keypoints < 0 or args.lookahead_weight < 0:
-        raise SystemExit("graft pretrain: --keypoints and --lookahead-weight must not be negative")
+    if args.keypoints < 0 or args.lookahead_weight < 0 or args.layout_weight < 0:
+        raise SystemExit("graft pretrain: --keypoints, --lookahead-weight and --layout-weight must not be negative")
+    if args.layout_weight > 0 and args.keypoints < 1:
+        raise SystemExit(f"graft pretrain: --layout-weight {args.layout_weight} needs --keypoints N (it reads them)")
     if args.lookahead_weight > 0 and args.keypoints < 1:
         raise SystemExit(
             f"graft pretrain: --lookahead-weight {args.lookahead_weight} needs --keypoints N (the objective reads "
@@ -255,6 +264,7 @@ def run(args: argparse.Namespace) -> int:
         keep_checkpoints=args.keep_checkpoints,
         expert_labels=args.labels == "expert",
         lambda_lookahead=args.lookahead_weight,
+        lambda_layout=args.layout_weight,
         shift_pixels=args.shift_pixels,
         fit_state_norm=args.state_norm == "fit",
         seed=args.seed,
@@ -278,6 +288,8 @@ def run(args: argparse.Namespace) -> int:
         figures = {"loss": f"{info['loss']:.3f}", "fm": f"{info['fm/loss']:.3f}", "bc": f"{info['bc']:.4f}"}
         if "lookahead" in info:
             figures["ahead"] = f"{info['lookahead']:.3f}"
+        if "layout" in info:
+            figures["layout"] = f"{info['layout']:.3f}"
         bar.set_postfix(figures)
 
     try:
@@ -291,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
             init=args.init,
             expert_from=args.expert_from_pi0,
         )
-    except (CheckpointError, Pi0WeightsError) as err:
+    except (CheckpointError, Pi0WeightsError, ValueError) as err:
         raise SystemExit(f"graft pretrain: {err}") from None
     bar.close()
     ran = result.steps - result.resumed_from

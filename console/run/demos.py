@@ -78,6 +78,8 @@ def record_episode(
     Returns (success, failure mode).
     """
     obs, _ = env.reset(seed=seed)
+    # The layout this seed gave the task's object groups (metres, planar), for pretraining's layout objective.
+    layout = {group: [float(v) for v in offset] for group, offset in env.object_offsets.items()}
     expert = sim.make_expert(env, noise=noise, seed=seed)
     mask_rng = np.random.default_rng(seed)
     writer = EpisodeLogWriter(path, meta)
@@ -102,7 +104,8 @@ def record_episode(
         if proposals != "none":
             writer.write_proposals(t, _proposals(env, proposals, mask_rng))
         episode_info = {key: meta[key] for key in ("task", "seed", "noise", "proposals", "randomize_range")}
-        writer.close(bool(terminated), bool(truncated), success=True, info={**episode_info, "expert": "scripted"})
+        info = {**episode_info, "expert": "scripted", "layout": layout}
+        writer.close(bool(terminated), bool(truncated), success=True, info=info)
         return True, None
     except BaseException:
         writer.discard()

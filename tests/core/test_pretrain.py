@@ -290,3 +290,75 @@ def test_pretraining_can_start_both_experts_from_a_pi0_checkpoints_expert(model_
         assert torch.equal(head.expert.final_norm.weight, pi0[f"{root}norm.weight"])
     with pytest.raises(ValueError, match="layer_style 'gemma'"):  # the plain expert has no gate to fill
         pretrain(_records(model_cfg), model_cfg, _cfg(steps=1), tmp_path / "b", expert_from=tmp_path / "pi0")
+
+
+def _with_layouts(records, groups=(1, 2)):
+    """Give each record the layout its recorder would keep: one planar offset per object group."""
+    for i, record in enumerate(records):
+        count = groups[i % len(groups)]
+        record.info["layout"] = {f"group{g}": [0.01 * (i + 1), -0.005 * (g + 1)] for g in range(count)}
+    return records
+
+
+def test_demo_dataset_layout_pads_tasks_with_fewer_object_groups(model_cfg):
+    records = _with_layouts(_records(model_cfg, episodes=2, length=12))
+    dataset = demo_dataset(records, model_cfg.prefix, horizon=4, layout=True)
+    per_episode = dataset.num_windows // 2
+    assert dataset.layout.shape == (dataset.num_windows, 2, 2)
+    assert dataset.layout_mask[:per_episode].tolist() == [[True, False]] * per_episode  # one group, one slot padded
+    assert dataset.layout_mask[per_episode:].all()
+    assert torch.allclose(dataset.layout[0, 0], torch.tensor([0.01, -0.005]))
+    assert torch.allclose(dataset.layout[-1, 1], torch.tensor([0.02, -0.01]))
+    # The second slot's spread is over the windows that hold it only: one episode, so no spread (the 1 mm floor).
+    assert dataset.layout_scale()[1].tolist() == pytest.approx([1e-3, 1e-3])
+    assert demo_dataset(records, model_cfg.prefix, horizon=4).layout is None  # not asked for
+    del records[0].info["layout"]
+    with pytest.raises(ValueError, match="records no object layout"):
+        demo_dataset(records, model_cfg.prefix, horizon=4, layout=True)
+
+
+def test_the_layout_objective_trains_the_keypoints_resumes_and_stays_out_of_the_prior(model_cfg, tmp_path):
+    from graft_core.checkpoint import PriorModel
+    from graft_core.layout_probe import LayoutProbe
+
+    with_keypoints = dataclasses.replace(model_cfg, expert=dataclasses.replace(model_cfg.expert, keypoints=2))
+    records = _with_layouts(_records(model_cfg))
+    dataset = demo_dataset(records, model_cfg.prefix, horizon=4, layout=True)
+    torch.manual_seed(0)
+    prior = PriorModel(with_keypoints)
+    experts = {"flow": prior.flow_head.expert, "consistency": prior.consistency_head.expert}
+    probe = LayoutProbe(experts, groups=2)
+    windows = torch.arange(dataset.num_windows)
+    obs, _ = dataset.batch(windows)
+    target = dataset.layout / dataset.layout_scale()
+    probe.loss(experts, prior.prefix(obs), obs.state, target, dataset.layout_mask).backward()
+    for expert in experts.values():  # the objective alone reaches each expert's keypoint logits
+        assert all(layer.weight.grad.abs().sum() > 0 for layer in expert.keypoints.logits)
+        assert expert.action_out.weight.grad is None  # and nothing the actions are read from
+    # A padded slot costs nothing: moving its target leaves the loss where it was.
+    moved = target.clone()
+    moved[~dataset.layout_mask] = 100.0
+    with torch.no_grad():
+        prefix = prior.prefix(obs)
+        assert torch.equal(
+            probe.loss(experts, prefix, obs.state, target, dataset.layout_mask),
+            probe.loss(experts, prefix, obs.state, moved, dataset.layout_mask),
+        )
+
+    cfg = _cfg(steps=6, checkpoint_every=3, lambda_lookahead=1.0, lambda_layout=1.0)
+    terms = []
+    straight = pretrain(records, with_keypoints, cfg, tmp_path / "straight", progress=lambda s, i: terms.append(i))
+    assert len(terms) == 6 and all(np.isfinite(t["layout"]) for t in terms)
+
+    def interrupt(step, info):
+        if step == 4:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        pretrain(records, with_keypoints, cfg, tmp_path / "resumed", progress=interrupt)
+    resumed = pretrain(records, with_keypoints, cfg, tmp_path / "resumed")
+    assert resumed.resumed_from == 3 and resumed.losses == straight.losses[3:]  # the probe resumed as well
+    assert not any("layout" in name for name in load_prior(straight.prior_dir).state_dict())
+    policy_from_prior(straight.prior_dir, "graft")  # a prior made with it builds a method's policy as any other
+    with pytest.raises(ValueError, match="layout objective needs keypoints"):
+        pretrain(records, model_cfg, _cfg(steps=1, lambda_layout=1.0), tmp_path / "none")

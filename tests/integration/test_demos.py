@@ -44,6 +44,10 @@ def test_recording_resumes_after_the_last_seed(tmp_path):
     records, _ = load_episodes(tmp_path)
     assert all(r.proposals == {} for r in records)
     assert not np.array_equal(records[0].actions[:5], records[1].actions[:5])  # different layouts and noise
+    env = sim.make(TASK, image_size=32, patch_size=8)
+    for record, seed in zip(records, seeds, strict=True):  # the layout each seed gave, for the layout objective
+        env.reset(seed=seed)
+        assert record.info["layout"] == {g: pytest.approx(list(o)) for g, o in env.object_offsets.items()}
     for record in records:  # the expert's clean action beside every noisy executed one (DART labels)
         assert record.expert_actions is not None and record.expert_actions.shape == record.actions.shape
         assert not np.array_equal(record.expert_actions, record.actions)
