@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "console.commands.demos",
     "console.commands.pretrain",
     "console.commands.select_prior",
+    "console.commands.eval_prior",
     "console.commands.console_cmd",
 )
 

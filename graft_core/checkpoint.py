@@ -68,19 +68,33 @@ def prior_identity(prior_dir: str | Path) -> dict[str, str]:
     }
 
 
-EVALUATION_FILE = "evaluation.json"  # the prior's measured frozen success per task, beside its weights
+EVALUATION_FILE = "evaluation.json"  # the prior's measured frozen success per method and task, beside its weights
+EVALUATION_FORMAT = "graft.prior_evaluation"
+# 2: figures per method (each method acts with its own head, and anchors or not); 1 held rl-cp's alone.
+EVALUATION_VERSION = 2
 
 
-def prior_frozen_success(prior_dir: str | Path) -> dict[str, float]:
-    """Task -> the prior's measured frozen success rate, from its evaluation.json; {} when it has none or the
-    file was measured on other weights or another config (its fingerprints differ from the folder's)."""
+def read_prior_evaluation(prior_dir: str | Path) -> dict | None:
+    """The prior's evaluation.json ({"methods": {method: {task: figures}}, ...}, written by `graft eval-prior`);
+    None when it has none, it is of another format or version, or it was measured on other weights or another
+    config (its fingerprints differ from the folder's)."""
     path = Path(prior_dir) / EVALUATION_FILE
     if not path.is_file():
-        return {}
+        return None
     record = json.loads(path.read_text())
+    if record.get("format") != EVALUATION_FORMAT or record.get("version") != EVALUATION_VERSION:
+        return None
     if any(record.get(key) != value for key, value in prior_identity(prior_dir).items()):
-        return {}
-    return {task: float(figures["success_rate"]) for task, figures in record.get("tasks", {}).items()}
+        return None
+    return record
+
+
+def prior_frozen_success(prior_dir: str | Path, method: str) -> dict[str, float]:
+    """Task -> the frozen success rate of `method`'s policy built from the prior, as its evaluation.json
+    measured it; {} when there is no current evaluation of that method."""
+    record = read_prior_evaluation(prior_dir) or {}
+    tasks = record.get("methods", {}).get(method, {})
+    return {task: float(figures["success_rate"]) for task, figures in tasks.items()}
 
 
 # ----- configs ---------------------------------------------------------------------------------------------

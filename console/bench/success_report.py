@@ -35,17 +35,29 @@ def _final10_rate(cell: dict) -> float:
     return cell["final10_successes"] / max(cell["final10_episodes"], 1)
 
 
+def _prior_column(cfg: SuccessBenchConfig, method: str, tasks: list[str]) -> str:
+    """The method's frozen success from the prior, per task and over them; "n/a" where it was not measured."""
+    prior = prior_frozen_success(cfg.prior_dir, method)
+    per_task = " / ".join(f"{100 * prior[t]:.0f}" if t in prior else "n/a" for t in tasks)
+    overall = f"{100 * statistics.fmean(prior[t] for t in tasks):.0f}" if all(t in prior for t in tasks) else "n/a"
+    return f"{per_task}; {overall}"
+
+
 def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
     by = {(c["method"], c["task"], c["seed"]): c for c in cells}
     tasks = list(cfg.tasks)
-    header = "| Method | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | Overall | Paper (final 10, overall) |"
+    header = (
+        "| Method | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | Overall | Paper (final 10, overall) | "
+        f"Prior, frozen ({' / '.join(SHORT.get(t, t) for t in tasks)}; overall) |"
+    )
     lines = [
         f"Success (%) over seeds {list(cfg.seeds)}: final 10 training episodes / frozen evaluation "
         f"({cfg.eval_episodes} episodes); mean ± 95% interval over seeds; the paper's final 10 in brackets. "
-        "Overall: the tasks' mean per seed, over the seeds that have every task.",
+        "Overall: the tasks' mean per seed, over the seeds that have every task. Prior: the method's own policy "
+        "as the prior builds it, frozen, before adaptation (the prior's evaluation.json, `graft eval-prior`).",
         "",
         header,
-        "|" + "---|" * (len(tasks) + 3),
+        "|" + "---|" * (len(tasks) + 4),
     ]
     for method in cfg.methods:
         row = [method]
@@ -64,14 +76,8 @@ def markdown_table(cfg: SuccessBenchConfig, cells: list[dict]) -> str:
         row.append(
             f"{sum(paper[t] for t in tasks)}/{10 * len(tasks)} ({10 * sum(paper[t] for t in tasks) / len(tasks):.1f}%)"
         )
+        row.append(_prior_column(cfg, method, tasks))
         lines.append("| " + " | ".join(row) + " |")
-    prior = prior_frozen_success(cfg.prior_dir)
-    if prior and all(t in prior for t in tasks):
-        mean = statistics.fmean(prior[t] for t in tasks)
-        cols = [f"- / {100 * prior[t]:.0f}" for t in tasks]
-        lines.append(
-            "| the prior, before adaptation (rl-cp, frozen) | " + " | ".join(cols) + f" | - / {100 * mean:.0f} | |"
-        )
     return "\n".join(lines)
 
 

@@ -58,6 +58,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="change one run setting on top of the recipe, as graft train --set (one piece of a recipe study; "
         "give it its own --out)",
     )
+    parser.add_argument(
+        "--prior",
+        type=Path,
+        default=None,
+        help="the prior every cell adapts (default: the shipped one); a grid's cells are of one prior only, so give "
+        "another its own --out",
+    )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the table and curves")
 
 
@@ -85,6 +92,10 @@ def run(args: argparse.Namespace) -> int:
             cfg = dataclasses.replace(cfg, tasks=tuple(args.tasks))
         if args.methods:
             cfg = dataclasses.replace(cfg, methods=tuple(args.methods))
+        if args.prior is not None:
+            if not (args.prior / "config.json").is_file():
+                raise SystemExit(f"graft bench success: no prior at {args.prior} (no config.json)")
+            cfg = dataclasses.replace(cfg, prior_dir=args.prior)
     try:
         check_config(cfg)
     except ValueError as err:

@@ -441,7 +441,7 @@ class RunManager:
         if run is not None:
             runtime = run.runtime
             learner = runtime.learner.stats()
-            status["prior_success"] = prior_frozen_success(run.spec.prior_dir).get(run.spec.task)
+            status["prior_success"] = prior_frozen_success(run.spec.prior_dir, run.spec.method).get(run.spec.task)
             status.update(
                 episode=runtime.episode_index,
                 env_steps=runtime.env_steps,

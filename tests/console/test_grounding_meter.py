@@ -87,3 +87,28 @@ def test_the_console_status_carries_the_critics_value_of_the_chunk_in_use(live):
     assert f"this chunk Q {value:.2f}" in line and "replay Q 0.50" in line and "best of" not in line
     assert manager.status()["chunk_candidates"] == 1  # the paper's actor: one sample
     assert f"this chunk Q {value:.2f} (their best of 8)" in critics_line({"critic/q_mean": 0.5}, value, 8)
+
+
+def test_the_console_status_carries_the_frozen_success_of_the_runs_own_method_from_its_prior(live, console_root):
+    import json
+
+    from graft_core.checkpoint import EVALUATION_FILE, EVALUATION_FORMAT, EVALUATION_VERSION, prior_identity
+
+    _, manager = live
+    status = manager.status()
+    run = manager.run
+    method, task = run.spec.method, run.spec.task
+    other = "rl-cp" if method != "rl-cp" else "rl-fm"
+    record = {
+        "format": EVALUATION_FORMAT,
+        "version": EVALUATION_VERSION,
+        **prior_identity(run.spec.prior_dir),
+        "methods": {method: {task: {"success_rate": 0.3}}, other: {task: {"success_rate": 0.7}}},
+    }
+    path = console_root / "prior" / EVALUATION_FILE
+    assert str(path.parent) == str(run.spec.prior_dir) and status["prior_success"] is None  # none measured yet
+    path.write_text(json.dumps(record))
+    try:
+        assert manager.status()["prior_success"] == 0.3  # its own method's start, not another's
+    finally:
+        path.unlink()

@@ -182,8 +182,9 @@ def test_write_report_keeps_partial_results_and_report_only_reads_them(tmp_path,
     assert finished_cells(cfg) == [cell]
     text = write_report(cfg, finished_cells(cfg))
     assert text.startswith("1 of 2 cells finished")
-    # The shipped prior's own frozen success on the task (liquid transfer: 0/50) stands beside the methods.
-    assert "| the prior, before adaptation (rl-cp, frozen) | - / 0 | - / 0 | |" in text
+    # Each method's own frozen start from the shipped prior stands in its row (rl-cp on liquid transfer: 0/50).
+    rl_cp = next(line for line in text.splitlines() if line.startswith("| rl-cp"))
+    assert rl_cp.endswith("| 0; 0 |") and "Prior, frozen (PL; overall)" in text
     assert (tmp_path / "table.md").read_text().strip() == text
     assert json.loads((tmp_path / "cells.json").read_text()) == [cell]
     with Image.open(tmp_path / "curves.png") as png:
@@ -249,6 +250,27 @@ def test_a_cell_from_another_prior_or_other_settings_is_refused_not_mixed_in(tmp
     weights_only = {k: v for k, v in same.items() if k != "prior_config"}
     (folder / "cell.json").write_text(json.dumps(weights_only))
     assert run_cell(cfg, "liquid_transfer", "graft", 0, progress=False) == weights_only
+
+
+def test_the_command_adapts_the_prior_it_is_given_and_refuses_a_folder_without_one(tmp_path, capsys):
+    import shutil
+
+    from graft_core.checkpoint import DEFAULT_PRIOR_DIR
+
+    args = ["bench", "success", "--out", str(tmp_path / "out"), "--tasks", "liquid_transfer", "--methods", "graft"]
+    with pytest.raises(SystemExit, match="no prior at"):
+        main([*args, "--prior", str(tmp_path / "missing"), "--report-only"])
+    tuned = tmp_path / "tuned"
+    shutil.copytree(DEFAULT_PRIOR_DIR, tuned)
+    (tuned / "config.json").write_text((tuned / "config.json").read_text().replace('"meta": {', '"meta": {"x": 1, ', 1))
+    cfg = SuccessBenchConfig(out_dir=tmp_path / "out", methods=("graft",), tasks=("liquid_transfer",), seeds=(0,))
+    _cell_folder(cfg, "liquid_transfer", "graft")
+    (cell_dir(cfg, "liquid_transfer", "graft", 0) / "cell.json").write_text(
+        json.dumps(_recorded_cell(cfg, "graft", "liquid_transfer"))
+    )
+    assert main([*args, "--seeds", "0", "--report-only"]) == 0  # the shipped prior's cell
+    with pytest.raises(RuntimeError, match="prior_config"):  # made from the shipped prior, not the one given
+        main([*args, "--seeds", "0", "--prior", str(tuned), "--report-only"])
 
 
 def test_an_interrupted_cell_resumes_only_under_the_settings_it_started_with(tmp_path):

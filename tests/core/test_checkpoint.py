@@ -181,24 +181,24 @@ def test_a_version_1_checkpoint_is_refused_with_the_reason(prior, tmp_path):
     assert str(path) in str(err.value)
 
 
-def test_the_priors_frozen_success_is_read_only_for_the_weights_it_was_measured_on(tmp_path):
+def test_the_priors_frozen_success_is_read_per_method_and_only_for_the_weights_it_was_measured_on(tmp_path):
     import json
     import shutil
 
     from graft_core.checkpoint import DEFAULT_PRIOR_DIR, EVALUATION_FILE, prior_frozen_success
+    from graft_core.config import METHODS
 
-    shipped = prior_frozen_success(DEFAULT_PRIOR_DIR)
-    assert shipped["petri_dish_delid"] == 0.54 and set(shipped) == {
-        "petri_dish_delid",
-        "centrifuge_tube_load",
-        "liquid_transfer",
-        "pipette_tip_attach",
-    }
+    tasks = {"petri_dish_delid", "centrifuge_tube_load", "liquid_transfer", "pipette_tip_attach"}
+    shipped = {method: prior_frozen_success(DEFAULT_PRIOR_DIR, method) for method in METHODS}
+    assert all(set(rates) == tasks for rates in shipped.values()), "the shipped prior's evaluation is incomplete"
+    assert all(0.0 <= rate <= 1.0 for rates in shipped.values() for rate in rates.values())
+    assert shipped["graft-union"] == shipped["graft"]  # the same policy from a prior: one rollout, one figure
+    assert prior_frozen_success(DEFAULT_PRIOR_DIR, "no-such-method") == {}
     copy = tmp_path / "prior"
     shutil.copytree(DEFAULT_PRIOR_DIR, copy)
-    assert prior_frozen_success(copy) == shipped
+    assert prior_frozen_success(copy, "graft") == shipped["graft"]
     record = json.loads((copy / EVALUATION_FILE).read_text())
     record["prior"] = "0" * len(record["prior"])  # measured on other weights
     (copy / EVALUATION_FILE).write_text(json.dumps(record))
-    assert prior_frozen_success(copy) == {}
-    assert prior_frozen_success(tmp_path) == {}  # no evaluation at all
+    assert prior_frozen_success(copy, "graft") == {}
+    assert prior_frozen_success(tmp_path, "graft") == {}  # no evaluation at all
