@@ -87,7 +87,7 @@ def live_manager(tmp_path, task: FakeTask | None = None) -> tuple[RunManager, Li
     manager = RunManager(ManagerConfig(runs_dir=tmp_path / "runs"))
     prefix = SimpleNamespace(views=("side", "wrist"), image_size=32, patch_size=8)
     config = SimpleNamespace(model=SimpleNamespace(prefix=prefix))
-    spec = SimpleNamespace(prior_dir=str(tmp_path / "no-prior"), task="fake")
+    spec = SimpleNamespace(prior_dir=str(tmp_path / "no-prior"), task="fake", method="graft")
     manager.run = run = SimpleNamespace(runtime=FakeRuntime(), run_dir=tmp_path, config=config, spec=spec)
     live = LiveEnv(
         task or FakeTask(),
