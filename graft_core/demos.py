@@ -137,7 +137,7 @@ def demo_dataset(
         raise ValueError("pretraining needs at least one demonstration episode")
     layouts = [episode_layout(r) for r in records] if layout else []
     groups = max((len(x) for x in layouts), default=0)
-    frames, chunks, lookahead, offsets = [], [], [], []
+    frames, chunks, lookahead, window_episodes = [], [], [], []
     for index, record in enumerate(records):
         if expert_labels:
             if record.expert_actions is None:
@@ -151,17 +151,17 @@ def demo_dataset(
             chunks.append(window.actions)
             ahead = [tcp_xy[min(step + k, len(tcp_xy) - 1)] - tcp_xy[step] for k in lookahead_steps]
             lookahead.append(np.asarray(ahead, dtype=np.float32).reshape(len(lookahead_steps), 2))
-            if layout:
-                offsets.append(layouts[index])
+            window_episodes.append(index)
     if not chunks:
         raise ValueError(f"no {horizon}-step windows in {len(records)} episodes (all shorter than the horizon?)")
     ahead = torch.from_numpy(np.stack(lookahead)) if lookahead_steps else None
     slots = None
     if layout:
-        values = torch.zeros(len(offsets), groups, 2)  # (W, G, 2)
-        mask = torch.zeros(len(offsets), groups, dtype=torch.bool)  # (W, G)
-        for w, episode_offsets in enumerate(offsets):
-            values[w, : len(episode_offsets)] = torch.tensor(episode_offsets, dtype=torch.float32)
-            mask[w, : len(episode_offsets)] = True
-        slots = (values, mask)
+        values = torch.zeros(len(records), groups, 2)  # (E, G, 2), padded where a task has fewer groups
+        mask = torch.zeros(len(records), groups, dtype=torch.bool)  # (E, G)
+        for e, episode_offsets in enumerate(layouts):
+            values[e, : len(episode_offsets)] = torch.tensor(episode_offsets, dtype=torch.float32)
+            mask[e, : len(episode_offsets)] = True
+        episode_of_window = torch.tensor(window_episodes)  # (W,)
+        slots = (values[episode_of_window], mask[episode_of_window])  # (W, G, 2), (W, G)
     return frames_dataset(frames, chunks, cfg, len(records), ahead, slots)

@@ -66,6 +66,25 @@ def _write(prior_dir: Path, record: dict) -> None:
     partial.replace(path)  # a stop mid-write leaves the last whole record
 
 
+def _current_figures(figures: dict | None, task: str) -> bool:
+    return figures is not None and figures.get("task_version") == sim.TASKS[task].version
+
+
+def _shared_figures(measured: dict, method: str, task: str, policy_cfg: dict) -> dict | None:
+    """The task's figures of another method the prior builds into the same policy, measured (not shared) under
+    the task's current version; None when there is none."""
+    for other, figures_by_task in measured.items():
+        figures = figures_by_task.get(task)
+        if (
+            other != method
+            and policy_cfg.get(other) == policy_cfg[method]
+            and _current_figures(figures, task)
+            and "same_policy_as" not in figures
+        ):
+            return {**figures, "same_policy_as": other}
+    return None
+
+
 def evaluate_prior(
     prior_dir: str | Path,
     methods: Sequence[str],
@@ -87,26 +106,15 @@ def evaluate_prior(
     prior_cfg = model_config_from_dict(read_config(prior_dir)["model"])
     policy_cfg = {m: method_model_config(prior_cfg, m) for m in methods}  # raises for an unknown method
     measured = record["methods"]
-    for task in tasks:
-        for method in methods:
+    for method in methods:
+        policy = None  # built once per method, only if some task needs a rollout
+        for task in tasks:
             figures = measured.get(method, {}).get(task)
-            if figures is None or figures.get("task_version") != sim.TASKS[task].version:
-                twin = next(
-                    (
-                        other
-                        for other, tasks_done in measured.items()
-                        if other != method
-                        and other in policy_cfg
-                        and policy_cfg[other] == policy_cfg[method]
-                        and tasks_done.get(task, {}).get("task_version") == sim.TASKS[task].version
-                        and "same_policy_as" not in tasks_done[task]
-                    ),
-                    None,
-                )
-                if twin is not None:
-                    figures = {**measured[twin][task], "same_policy_as": twin}
-                else:
-                    policy = policy_from_prior(prior_dir, method).eval()
+            if not _current_figures(figures, task):
+                figures = _shared_figures(measured, method, task, policy_cfg)
+                if figures is None:
+                    if policy is None:
+                        policy = policy_from_prior(prior_dir, method).eval()
                     start = time.perf_counter()
                     result = evaluate(policy, task, episodes, seed)
                     figures = _figures(result, task, command, time.perf_counter() - start)

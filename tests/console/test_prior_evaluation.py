@@ -22,7 +22,7 @@ def prior(tmp_path, monkeypatch):
     copy.mkdir()
     for name in ("config.json", "model.safetensors"):
         shutil.copy(DEFAULT_PRIOR_DIR / name, copy / name)
-    rollouts = []
+    rollouts, built = [], []
 
     def fake_evaluate(policy, task, episodes, seed):
         rollouts.append((policy.method, task))
@@ -35,16 +35,22 @@ def prior(tmp_path, monkeypatch):
         def eval(self):
             return self
 
-    monkeypatch.setattr(prior_evaluation, "policy_from_prior", lambda d, method: _Policy(method))
+    def build(directory, method):
+        built.append(method)
+        return _Policy(method)
+
+    monkeypatch.setattr(prior_evaluation, "policy_from_prior", build)
     monkeypatch.setattr(prior_evaluation, "evaluate", fake_evaluate)
-    return copy, rollouts
+    return copy, rollouts, built
 
 
 def test_each_method_gets_its_own_figure_and_graft_union_shares_grafts_policy(prior):
-    directory, rollouts = prior
+    directory, rollouts, built = prior
     methods = ["rl-fm", "rl-cp", "graft", "graft-union"]
     evaluate_prior(directory, methods, ["petri_dish_delid", "liquid_transfer"], episodes=5)
-    # graft-union's policy from the prior is graft's (the same head and anchors): it is not rolled out again.
+    # graft-union's policy from the prior is graft's (the same head and anchors): it is not rolled out again,
+    # and each method's policy is built once for all its tasks.
+    assert built == ["rl-fm", "rl-cp", "graft"]
     assert sorted(rollouts) == sorted(
         (m, t) for m in ("rl-fm", "rl-cp", "graft") for t in ("petri_dish_delid", "liquid_transfer")
     )
@@ -57,7 +63,7 @@ def test_each_method_gets_its_own_figure_and_graft_union_shares_grafts_policy(pr
 
 
 def test_an_interrupted_evaluation_keeps_what_it_measured_and_resumes(prior, monkeypatch):
-    directory, rollouts = prior
+    directory, rollouts, built = prior
     real = prior_evaluation.evaluate
 
     def stop_on_graft(policy, task, episodes, seed):
@@ -77,18 +83,19 @@ def test_an_interrupted_evaluation_keeps_what_it_measured_and_resumes(prior, mon
 
 
 def test_figures_of_other_weights_are_not_read_and_are_measured_again(prior):
-    directory, rollouts = prior
+    directory, rollouts, built = prior
     evaluate_prior(directory, ["rl-cp"], ["petri_dish_delid"], episodes=5)
     record = json.loads((directory / EVALUATION_FILE).read_text())
     record["prior"] = "0" * len(record["prior"])  # as if the weights had been replaced since
     (directory / EVALUATION_FILE).write_text(json.dumps(record))
     assert prior_frozen_success(directory, "rl-cp") == {}
     evaluate_prior(directory, ["rl-cp"], ["petri_dish_delid"], episodes=5)
-    assert len(rollouts) == 2 and prior_frozen_success(directory, "rl-cp") == {"petri_dish_delid": 0.6}
+    assert len(rollouts) == 2
+    assert prior_frozen_success(directory, "rl-cp") == {"petri_dish_delid": 0.6}
 
 
 def test_a_record_of_an_older_task_version_is_measured_again(prior):
-    directory, rollouts = prior
+    directory, rollouts, built = prior
     evaluate_prior(directory, ["rl-cp"], ["petri_dish_delid"], episodes=5)
     record = json.loads((directory / EVALUATION_FILE).read_text())
     record["methods"]["rl-cp"]["petri_dish_delid"]["task_version"] -= 1
@@ -98,12 +105,12 @@ def test_a_record_of_an_older_task_version_is_measured_again(prior):
 
 
 def test_bad_input_is_refused_before_any_rollout(prior):
-    directory, rollouts = prior
+    directory, rollouts, built = prior
     with pytest.raises(ValueError, match="unknown or no tasks"):
         evaluate_prior(directory, ["rl-cp"], ["no_such_task"], episodes=5)
     with pytest.raises(ValueError, match="unknown method"):
         evaluate_prior(directory, ["rl-cp", "sac"], ["petri_dish_delid"], episodes=5)
-    assert rollouts == []
+    assert rollouts == [] and built == []
 
 
 def test_the_command_refuses_a_folder_that_is_not_a_prior(tmp_path):
