@@ -14,6 +14,7 @@ Dimension legend: W windows, B batch, H horizon, A action dim, T_text text token
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -49,14 +50,16 @@ class DemoDataset:
     def num_windows(self) -> int:
         return int(self.chunks.shape[0])
 
+    @functools.cached_property
     def lookahead_scale(self) -> Tensor:
         """(S_l, 2) standard deviation of `lookahead` over the windows (floor 1 mm; 1 m for a single
-        window): the lookahead objective's units."""
+        window): the lookahead objective's units, computed once (the dataset does not change)."""
         return self.lookahead.std(dim=0).nan_to_num(1.0).clamp_min(1e-3)
 
+    @functools.cached_property
     def layout_scale(self) -> Tensor:
         """(G, 2) standard deviation of `layout` over the windows that hold each slot (floor 1 mm): the layout
-        objective's units."""
+        objective's units, computed once."""
         weight = self.layout_mask.float()[..., None]  # (W, G, 1)
         count = weight.sum(0).clamp_min(1.0)  # (G, 1)
         mean = (self.layout * weight).sum(0) / count

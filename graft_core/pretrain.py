@@ -219,12 +219,12 @@ def train_step(
     if cfg.lambda_lookahead > 0:
         if dataset.lookahead is None:
             raise ValueError("the lookahead objective needs a dataset built with lookahead_steps")
-        lookahead = dataset.lookahead[windows] / dataset.lookahead_scale()  # (B, S_l, 2)
+        lookahead = dataset.lookahead[windows] / dataset.lookahead_scale  # (B, S_l, 2)
     layout = None
     if cfg.lambda_layout > 0:
         if dataset.layout is None or probe is None:
             raise ValueError("the layout objective needs a dataset built with layouts and a layout probe")
-        layout = (probe, dataset.layout[windows] / dataset.layout_scale(), dataset.layout_mask[windows])
+        layout = (probe, dataset.layout[windows] / dataset.layout_scale, dataset.layout_mask[windows])
     loss, info = bc_losses(prior, obs, chunks, use_anchors, cfg, generator, lookahead, layout)
     if not torch.isfinite(loss):
         raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}: {info}")

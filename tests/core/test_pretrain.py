@@ -201,7 +201,7 @@ def test_demo_dataset_lookahead_is_the_tcp_planar_displacement_clamped_at_the_ep
     for j in range(dataset.num_windows):
         assert np.allclose(dataset.lookahead[j, 0].numpy(), xy[min(j + 2, 12)] - xy[j])
         assert np.allclose(dataset.lookahead[j, 1].numpy(), xy[12] - xy[j])  # 20 steps ahead is past the end
-    assert torch.allclose(dataset.lookahead_scale(), dataset.lookahead.std(dim=0).clamp_min(1e-3))
+    assert torch.allclose(dataset.lookahead_scale, dataset.lookahead.std(dim=0).clamp_min(1e-3))
     assert demo_dataset([record], model_cfg.prefix, horizon=4).lookahead is None  # not asked for
 
 
@@ -215,7 +215,7 @@ def test_the_lookahead_objective_trains_the_keypoints_of_both_experts(model_cfg,
     torch.manual_seed(0)
     prior = PriorModel(with_keypoints)
     obs, _ = dataset.batch(torch.arange(6))
-    target = dataset.lookahead[:6] / dataset.lookahead_scale()  # (6, S_l, 2)
+    target = dataset.lookahead[:6] / dataset.lookahead_scale  # (6, S_l, 2)
     prefix = prior.prefix(obs)
     heads = (prior.flow_head, prior.consistency_head)
     sum((h.expert.lookahead(prefix, obs.state) - target).pow(2).mean() for h in heads).backward()
@@ -310,7 +310,7 @@ def test_demo_dataset_layout_pads_tasks_with_fewer_object_groups(model_cfg):
     assert torch.allclose(dataset.layout[0, 0], torch.tensor([0.01, -0.005]))
     assert torch.allclose(dataset.layout[-1, 1], torch.tensor([0.02, -0.01]))
     # The second slot's spread is over the windows that hold it only: one episode, so no spread (the 1 mm floor).
-    assert dataset.layout_scale()[1].tolist() == pytest.approx([1e-3, 1e-3])
+    assert dataset.layout_scale[1].tolist() == pytest.approx([1e-3, 1e-3])
     assert demo_dataset(records, model_cfg.prefix, horizon=4).layout is None  # not asked for
     del records[0].info["layout"]
     with pytest.raises(ValueError, match="records no object layout"):
@@ -330,7 +330,7 @@ def test_the_layout_objective_trains_the_keypoints_resumes_and_stays_out_of_the_
     probe = LayoutProbe(experts, groups=2)
     windows = torch.arange(dataset.num_windows)
     obs, _ = dataset.batch(windows)
-    target = dataset.layout / dataset.layout_scale()
+    target = dataset.layout / dataset.layout_scale
     probe.loss(experts, prior.prefix(obs), obs.state, target, dataset.layout_mask).backward()
     for expert in experts.values():  # the objective alone reaches each expert's keypoint logits
         assert all(layer.weight.grad.abs().sum() > 0 for layer in expert.keypoints.logits)
