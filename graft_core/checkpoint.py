@@ -74,25 +74,28 @@ EVALUATION_FORMAT = "graft.prior_evaluation"
 EVALUATION_VERSION = 2
 
 
-def read_prior_evaluation(prior_dir: str | Path) -> dict | None:
+def read_prior_evaluation(prior_dir: str | Path, identity: dict[str, str] | None = None) -> dict | None:
     """The prior's evaluation.json ({"methods": {method: {task: figures}}, ...}, written by `graft eval-prior`);
     None when it has none, it is of another format or version, or it was measured on other weights or another
-    config (its fingerprints differ from the folder's)."""
+    config (its fingerprints differ from `identity`, the folder's `prior_identity` unless the caller already
+    holds it: hashing the weights takes tens of milliseconds)."""
     path = Path(prior_dir) / EVALUATION_FILE
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
     if record.get("format") != EVALUATION_FORMAT or record.get("version") != EVALUATION_VERSION:
         return None
-    if any(record.get(key) != value for key, value in prior_identity(prior_dir).items()):
+    if any(record.get(key) != value for key, value in (identity or prior_identity(prior_dir)).items()):
         return None
     return record
 
 
-def prior_frozen_success(prior_dir: str | Path, method: str) -> dict[str, float]:
+def prior_frozen_success(
+    prior_dir: str | Path, method: str, identity: dict[str, str] | None = None
+) -> dict[str, float]:
     """Task -> the frozen success rate of `method`'s policy built from the prior, as its evaluation.json
-    measured it; {} when there is no current evaluation of that method."""
-    record = read_prior_evaluation(prior_dir) or {}
+    measured it; {} when there is no current evaluation of that method (`identity` as `read_prior_evaluation`)."""
+    record = read_prior_evaluation(prior_dir, identity) or {}
     tasks = record.get("methods", {}).get(method, {})
     return {task: float(figures["success_rate"]) for task, figures in tasks.items()}
 

@@ -32,7 +32,7 @@ from console.live.live_env import EpisodeEnded, LiveEnv, LiveFrame, Verdict
 from console.live.ray_workers import RayWorkers, worker_summary
 from console.live.teleop import Teleop
 from console.run.factory import DEFAULT_TASK, Run, RunSpec, build_run
-from graft_core.checkpoint import DEFAULT_PRIOR_DIR, prior_frozen_success
+from graft_core.checkpoint import DEFAULT_PRIOR_DIR, EVALUATION_FILE, prior_frozen_success, prior_identity
 from graft_core.config import METHODS
 from graft_core.recipes import DEFAULT_RECIPE, RECIPES
 from graft_core.runtime.interventions import OverrideChannel
@@ -104,6 +104,9 @@ class RunManager:
         self._thread: threading.Thread | None = None
         self._stop_requested = threading.Event()
         self.listeners: list[Any] = []  # callables(event: str) told about state changes
+        # The live run's prior fingerprints, taken once: `status`, polled every second, only reads the small
+        # evaluation.json against them. The run acts with the weights it loaded, whatever the folder holds later.
+        self._run_prior: tuple[Run, dict[str, str]] | None = None
 
     # ----- lifecycle -------------------------------------------------------------------------------------
     def start(self, request: StartRequest) -> dict:
@@ -426,6 +429,14 @@ class RunManager:
         live = self.live
         return None if live is None else live.frame
 
+    def _prior_success(self, run: Run) -> float | None:
+        """The frozen success of the run's method on its task from its prior (None where not measured)."""
+        if not Path(run.spec.prior_dir, EVALUATION_FILE).is_file():
+            return None  # nothing to check the fingerprints against: no hashing
+        if self._run_prior is None or self._run_prior[0] is not run:
+            self._run_prior = (run, prior_identity(run.spec.prior_dir))
+        return prior_frozen_success(run.spec.prior_dir, run.spec.method, self._run_prior[1]).get(run.spec.task)
+
     def status(self) -> dict:
         with self._lock:
             run, live, state, request, teleop = self.run, self.live, self.state, self.request, self.teleop
@@ -441,7 +452,7 @@ class RunManager:
         if run is not None:
             runtime = run.runtime
             learner = runtime.learner.stats()
-            status["prior_success"] = prior_frozen_success(run.spec.prior_dir, run.spec.method).get(run.spec.task)
+            status["prior_success"] = self._prior_success(run)
             status.update(
                 episode=runtime.episode_index,
                 env_steps=runtime.env_steps,

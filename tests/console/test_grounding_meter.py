@@ -89,12 +89,18 @@ def test_the_console_status_carries_the_critics_value_of_the_chunk_in_use(live):
     assert f"this chunk Q {value:.2f} (their best of 8)" in critics_line({"critic/q_mean": 0.5}, value, 8)
 
 
-def test_the_console_status_carries_the_frozen_success_of_the_runs_own_method_from_its_prior(live, console_root):
+def test_the_console_status_carries_the_frozen_success_of_the_runs_own_method_from_its_prior(
+    live, console_root, monkeypatch
+):
     import json
 
+    import console.live.run_manager as run_manager
     from graft_core.checkpoint import EVALUATION_FILE, EVALUATION_FORMAT, EVALUATION_VERSION, prior_identity
 
     _, manager = live
+    hashed = []
+    monkeypatch.setattr(run_manager, "prior_identity", lambda d: hashed.append(d) or prior_identity(d))
+    manager._run_prior = None  # as on the run's first status
     status = manager.status()
     run = manager.run
     method, task = run.spec.method, run.spec.task
@@ -110,5 +116,6 @@ def test_the_console_status_carries_the_frozen_success_of_the_runs_own_method_fr
     path.write_text(json.dumps(record))
     try:
         assert manager.status()["prior_success"] == 0.3  # its own method's start, not another's
+        assert len(hashed) == 1  # the weights are hashed once per run, not at every poll
     finally:
         path.unlink()

@@ -185,7 +185,7 @@ def test_the_priors_frozen_success_is_read_per_method_and_only_for_the_weights_i
     import json
     import shutil
 
-    from graft_core.checkpoint import DEFAULT_PRIOR_DIR, EVALUATION_FILE, prior_frozen_success
+    from graft_core.checkpoint import DEFAULT_PRIOR_DIR, EVALUATION_FILE, prior_frozen_success, prior_identity
     from graft_core.config import METHODS
 
     tasks = {"petri_dish_delid", "centrifuge_tube_load", "liquid_transfer", "pipette_tip_attach"}
@@ -197,6 +197,9 @@ def test_the_priors_frozen_success_is_read_per_method_and_only_for_the_weights_i
     copy = tmp_path / "prior"
     shutil.copytree(DEFAULT_PRIOR_DIR, copy)
     assert prior_frozen_success(copy, "graft") == shipped["graft"]
+    identity = prior_identity(copy)  # a caller that already holds the fingerprints gets the same answer
+    assert prior_frozen_success(copy, "graft", identity) == shipped["graft"]
+    assert prior_frozen_success(copy, "graft", {**identity, "prior": "0" * 16}) == {}  # not for other weights
     record = json.loads((copy / EVALUATION_FILE).read_text())
     record["prior"] = "0" * len(record["prior"])  # measured on other weights
     (copy / EVALUATION_FILE).write_text(json.dumps(record))
