@@ -25,6 +25,11 @@ BENCHMARKS = (
     ("follow", "console.commands.bench_follow", "does the policy's end effector follow the objects' layout"),
     ("takeovers", "console.commands.bench_takeovers", "would the simulated human take over the policy's own successes"),
     (
+        "handovers",
+        "console.commands.bench_handovers",
+        "a run's logged episodes replayed: where the policy was at a takeover",
+    ),
+    (
         "learner-process",
         "console.commands.bench_learner_process",
         "the learner beside a 10 Hz loop (process or thread) against alone; publication, shipping, restart",

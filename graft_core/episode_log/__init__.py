@@ -29,7 +29,7 @@ and meta dicts round-trip exactly when they are made of JSON types.
 
 Writing: `EpisodeLogWriter(path, meta)` (streaming) or `write_episode(path, record, meta)`.
 Reading: `read_episode(path) -> LoadedEpisode(path, record, meta, steps)`,
-`read_episode_summary(path) -> EpisodeSummary`, `read_proposals(path)`,
+`read_episode_summary(path) -> EpisodeSummary`, `read_proposals(path)`, `read_steps(path) -> (meta, steps)`,
 `load_episodes(directory) -> (records, errors)`. Editing: `update_proposals(path, proposals)` (one save of a
 log at a time; `proposals_revision` counts them, a stale one raises `StaleProposals`).
 """
@@ -44,6 +44,7 @@ from graft_core.episode_log.reader import (
     read_episode,
     read_episode_summary,
     read_proposals,
+    read_steps,
 )
 from graft_core.episode_log.writer import EpisodeLogWriter, write_episode
 
@@ -63,6 +64,7 @@ __all__ = [
     "read_episode",
     "read_episode_summary",
     "read_proposals",
+    "read_steps",
     "update_proposals",
     "StaleProposals",
     "proposals_lock",

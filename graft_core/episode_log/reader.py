@@ -135,6 +135,20 @@ def read_proposals(path: str | Path) -> dict[int, ProposalMasks]:
         return dict(sorted(proposals.items()))
 
 
+def read_steps(path: str | Path) -> tuple[dict, list[dict]]:
+    """Only the episode meta and its /step records, t = 0..T-1, in step order (no image is decoded)."""
+    path = Path(path)
+    with open_log(path) as (reader, _, meta):
+        try:
+            steps = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[fmt.STEP_TOPIC])]
+        except Exception as e:
+            raise EpisodeLogError(path, f"unreadable steps ({type(e).__name__}: {e})") from e
+        steps.sort(key=lambda step: step["t"])
+        if [step["t"] for step in steps] != list(range(int(meta["length"]))):
+            raise EpisodeLogError(path, f"steps do not cover t = 0..{int(meta['length']) - 1}")
+        return meta, steps
+
+
 def read_episode(path: str | Path) -> LoadedEpisode:
     """Rebuild the exact EpisodeRecord (T + 1 observations, actions, ..., proposals) and its meta."""
     path = Path(path)

@@ -1,0 +1,146 @@
+"""Where the policy was when a person took over: a run's logged episodes replayed in the sim.
+
+An episode log holds the seed its episode was reset with and every action that was executed, so the sim
+replays it exactly; the replay is checked against the logged robot state at every step and refused if it
+drifts (another task version, or a log that is not the run's). At the handover, the first step a person or
+the simulated human drove, or at the end of an episode nobody took over, the probe reads where the tool
+centre point was against each of the task's objects (`object_positions()`) and why recovery looked
+unlikely then (`trouble_reason()`); over the policy's own steps before it, the closest it came to each.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from statistics import median
+
+import numpy as np
+
+REPLAY_TOLERANCE = 1e-5  # largest |replayed - logged| robot-state entry accepted (MuJoCo replays bit-exactly)
+
+
+@dataclass
+class Offset:
+    """The tool centre point against one object, millimetres: planar distance and height above it."""
+
+    xy_mm: float
+    z_mm: float
+    step: int
+
+
+@dataclass
+class Handover:
+    episode_id: str
+    seed: int
+    policy_version: int
+    length: int
+    success: bool
+    handover_step: int | None  # the first driven step; None when nobody took over
+    reason: str | None  # trouble_reason() at the handover ("late", "in_trouble", "terminal") or None
+    at_handover: dict[str, Offset]  # at the handover, or at the episode's last step
+    closest: dict[str, Offset]  # over the policy's own steps: the planar closest approach to each object
+
+
+def _offset(tcp: np.ndarray, target: np.ndarray, step: int) -> Offset:
+    d = tcp - target
+    return Offset(round(float(np.hypot(d[0], d[1])) * 1000, 1), round(float(d[2]) * 1000, 1), step)
+
+
+def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
+    """Replay one logged episode on `task` (a `sim` task, built with render=False) and read its handover."""
+    obs, _ = task.reset(seed=int(meta["seed"]))
+    handover = next((s["t"] for s in steps if s["intervention"]), None)
+    policy_steps = steps if handover is None else steps[:handover]
+    closest: dict[str, Offset] = {}
+    at: dict[str, Offset] = {}
+    reason = None
+    for step in steps[: len(policy_steps) + (handover is not None)]:
+        drift = float(np.abs(np.asarray(obs["state"]) - np.asarray(step["state"])).max())
+        if drift > REPLAY_TOLERANCE:
+            raise ValueError(
+                f"episode {meta['episode_id']} does not replay: the robot state differs from the log by {drift:.2e} "
+                f"at step {step['t']} (another task version, or a log of another run)"
+            )
+        tcp = task.arm_state().tcp_pos_world
+        objects = task.object_positions()
+        if step["t"] == handover:
+            reason = task.trouble_reason()
+            at = {name: _offset(tcp, pos, step["t"]) for name, pos in objects.items()}
+            break
+        for name, pos in objects.items():
+            here = _offset(tcp, pos, step["t"])
+            if name not in closest or here.xy_mm < closest[name].xy_mm:
+                closest[name] = here
+        obs, *_ = task.step(np.asarray(step["action"], dtype=np.float32))
+    if handover is None:
+        tcp = task.arm_state().tcp_pos_world
+        at = {name: _offset(tcp, pos, len(steps)) for name, pos in task.object_positions().items()}
+    return Handover(
+        episode_id=meta["episode_id"],
+        seed=int(meta["seed"]),
+        policy_version=int(steps[0]["policy_version"]) if steps else 0,
+        length=len(steps),
+        success=bool(meta["success"]),
+        handover_step=handover,
+        reason=reason,
+        at_handover=at,
+        closest=closest,
+    )
+
+
+def probe_run(run_dir: str | Path, episodes: int | None = None) -> tuple[str, list[Handover]]:
+    """(task, handovers) of a run's logged policy episodes, in episode order (the first `episodes`)."""
+    import sim
+    from graft_core.episode_log import list_episode_logs, read_steps
+
+    folder = Path(run_dir) / "episodes"
+    paths = list_episode_logs(folder)[:episodes] if folder.is_dir() else []
+    if not paths:
+        raise FileNotFoundError(f"no episode logs in {folder}")
+    task_name = None
+    results: list[Handover] = []
+    task = None
+    for path in paths:
+        meta, steps = read_steps(path)
+        if meta.get("is_demonstration"):
+            continue
+        if task is None:
+            task_name = meta["task"]
+            task = sim.make(task_name, render=False)
+        elif meta["task"] != task_name:
+            raise ValueError(f"{path}: task {meta['task']!r} in a run of {task_name!r}")
+        results.append(replay_handover(task, meta, steps))
+    if task is None:
+        raise FileNotFoundError(f"no policy episodes in {folder}")
+    return task_name, results
+
+
+def summarise(handovers: list[Handover]) -> dict:
+    """Counts by reason, and per reason the median offsets to each object at the handover."""
+    groups: dict[str, list[Handover]] = {}
+    for h in handovers:
+        key = "not taken over" if h.handover_step is None else h.reason or "no trouble"
+        groups.setdefault(key, []).append(h)
+    out = {}
+    for key, group in sorted(groups.items()):
+        names = group[0].at_handover
+        out[key] = {
+            "episodes": len(group),
+            "successes": sum(h.success for h in group),
+            "median_step": median(h.handover_step if h.handover_step is not None else h.length for h in group),
+            "median_at_handover": {
+                n: {
+                    "xy_mm": median(h.at_handover[n].xy_mm for h in group),
+                    "z_mm": median(h.at_handover[n].z_mm for h in group),
+                }
+                for n in names
+            },
+            "median_closest_xy_mm": {
+                n: median(xy) if (xy := [h.closest[n].xy_mm for h in group if n in h.closest]) else None for n in names
+            },
+        }
+    return out
+
+
+def as_json(handovers: list[Handover]) -> list[dict]:
+    return [asdict(h) for h in handovers]

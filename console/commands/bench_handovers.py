@@ -1,0 +1,45 @@
+"""`graft bench handovers RUN`: where the policy was when a person took over (console.bench.handover_probe)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from console.commands.bench import write_figures
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", type=Path, help="a run folder with episodes/ (a `graft train` run or a Table 1 cell)")
+    parser.add_argument("--episodes", type=int, default=None, help="only the first N episode logs")
+    parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.bench.handover_probe import as_json, probe_run, summarise
+
+    try:
+        task, handovers = probe_run(args.run, args.episodes)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"graft bench handovers: {e}") from e
+    names = list(handovers[0].at_handover)
+    print(f"{task}: {len(handovers)} policy episodes of {args.run}")
+    print(
+        "| episode | policy version | handover step | why | success | "
+        + " | ".join(f"{n} at handover xy / z (mm)" for n in names)
+        + " |"
+    )
+    print("|---|---|---|---|---|" + "---|" * len(names))
+    for h in handovers:
+        where = " | ".join(f"{h.at_handover[n].xy_mm:.0f} / {h.at_handover[n].z_mm:+.0f}" for n in names)
+        step = "-" if h.handover_step is None else h.handover_step
+        print(f"| {h.episode_id} | {h.policy_version} | {step} | {h.reason or '-'} | {h.success} | {where} |")
+    summary = summarise(handovers)
+    print("\nBy why the person stepped in: episodes, successes after it, median step; median xy / z (mm) to each")
+    print("object at the handover; median closest xy (mm) the policy came to each before it")
+    for key, group in summary.items():
+        where = ", ".join(f"{n} {v['xy_mm']:.0f} / {v['z_mm']:+.0f}" for n, v in group["median_at_handover"].items())
+        closest = ", ".join(f"{n} {v:.0f}" for n, v in group["median_closest_xy_mm"].items() if v is not None)
+        head = f"{group['episodes']} episodes, {group['successes']} successes, step {group['median_step']:g}"
+        print(f"- {key}: {head}; at the handover {where}; closest {closest}")
+    write_figures(args.out, {"task": task, "run": str(args.run), "summary": summary, "episodes": as_json(handovers)})
+    return 0

@@ -1,0 +1,90 @@
+"""`graft bench handovers`: a logged episode replays exactly, and the handover is read where it happened."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim
+from console.bench.handover_probe import probe_run, summarise
+from graft_core.episode_log import EpisodeLogWriter
+
+TASK = "petri_dish_delid"
+
+
+def _log(
+    run: Path, index: int, seed: int, actions: np.ndarray, driven_from: int | None, tamper_at: int | None = None
+) -> dict:
+    """Roll `actions` out from reset(seed), log them as a run's episode (its logged robot state off by 1 cm
+    at step `tamper_at`), and return what the sim said at the handover, or at the end."""
+    env = sim.make(TASK, render=False)
+    obs, _ = env.reset(seed=seed)
+    meta = {"task": TASK, "method": "graft", "seed": seed, "episode_id": f"ep{index:06d}", "is_demonstration": False}
+    writer = EpisodeLogWriter(run / "episodes" / f"episode_{index:06d}.mcap", meta)
+    seen = {}
+    for t, action in enumerate(actions):
+        driven = driven_from is not None and t >= driven_from
+        if t == driven_from:
+            seen = {"tcp": env.arm_state().tcp_pos_world.copy(), "objects": env.object_positions()}
+            seen["reason"] = env.trouble_reason()
+        logged = {**obs, "state": np.asarray(obs["state"]) + 0.01} if t == tamper_at else obs
+        writer.write_step(t, logged, action, 0.0, driven, {"policy_version": 7})
+        obs, *_ = env.step(action)
+    writer.write_final_observation(obs)
+    writer.close(False, True)
+    if driven_from is None:
+        seen = {"tcp": env.arm_state().tcp_pos_world.copy(), "objects": env.object_positions(), "reason": None}
+    return seen
+
+
+def test_the_handover_is_read_at_the_first_driven_step(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(12, 7)).astype(np.float32)
+    seen = _log(tmp_path, 0, seed=3, actions=actions, driven_from=8)
+    plain = _log(tmp_path, 1, seed=4, actions=actions[:6], driven_from=None)
+
+    task, handovers = probe_run(tmp_path)
+
+    assert task == TASK and [h.handover_step for h in handovers] == [8, None]
+    first, second = handovers
+    assert first.seed == 3 and first.policy_version == 7 and first.reason == seen["reason"]
+    for name, pos in seen["objects"].items():
+        d = seen["tcp"] - pos
+        assert first.at_handover[name].xy_mm == pytest.approx(np.hypot(d[0], d[1]) * 1000, abs=0.06)
+        assert first.at_handover[name].z_mm == pytest.approx(d[2] * 1000, abs=0.06)
+        assert first.closest[name].step < 8  # over the policy's own 8 steps only
+    for name, pos in plain["objects"].items():
+        d = plain["tcp"] - pos
+        assert second.at_handover[name].xy_mm == pytest.approx(np.hypot(d[0], d[1]) * 1000, abs=0.06)
+    summary = summarise(handovers)
+    assert summary["not taken over"]["episodes"] == 1
+    assert sum(group["episodes"] for group in summary.values()) == 2
+
+
+def test_a_log_that_does_not_replay_is_refused(tmp_path: Path) -> None:
+    actions = np.zeros((5, 7), dtype=np.float32)
+    _log(tmp_path, 0, seed=3, actions=actions, driven_from=None, tamper_at=2)
+
+    with pytest.raises(ValueError, match="does not replay.*at step 2"):
+        probe_run(tmp_path)
+
+
+def test_the_command_writes_its_figures(tmp_path: Path) -> None:
+    from console.cli import main
+
+    rng = np.random.default_rng(1)
+    _log(tmp_path, 0, seed=5, actions=rng.uniform(-1, 1, size=(6, 7)).astype(np.float32), driven_from=3)
+    out = tmp_path / "handovers.json"
+    assert main(["bench", "handovers", str(tmp_path), "--out", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["task"] == TASK and figures["episodes"][0]["handover_step"] == 3
+
+
+def test_a_folder_without_episodes_is_a_clear_error(tmp_path: Path) -> None:
+    from console.cli import main
+
+    with pytest.raises(SystemExit, match="no episode logs"):
+        main(["bench", "handovers", str(tmp_path)])
