@@ -5,7 +5,8 @@ replays it exactly; the replay is checked against the logged robot state at ever
 drifts (another task version, or a log that is not the run's). At the handover, the first step a person or
 the simulated human drove, or at the end of an episode nobody took over, the probe reads where the tool
 centre point was against each of the task's objects (`object_positions()`) and why recovery looked
-unlikely then (`trouble_reason()`); over the policy's own steps before it, the closest it came to each.
+unlikely then (`trouble_reason()`); over the policy's own steps before it, the closest it came to each and
+its lowest point near each (where it grasped or pressed).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from statistics import median
 import numpy as np
 
 REPLAY_TOLERANCE = 1e-5  # largest |replayed - logged| robot-state entry accepted (MuJoCo replays bit-exactly)
+DESCENT_RADIUS_MM = 50.0  # a descent onto an object: the lowest the TCP came within this planar distance of it
 
 
 @dataclass
@@ -39,6 +41,7 @@ class Handover:
     reason: str | None  # trouble_reason() at the handover ("late", "in_trouble", "terminal") or None
     at_handover: dict[str, Offset]  # at the handover, or at the episode's last step
     closest: dict[str, Offset]  # over the policy's own steps: the planar closest approach to each object
+    descent: dict[str, Offset]  # over them: the lowest point within DESCENT_RADIUS_MM of each (a grasp, a press)
 
 
 def _offset(tcp: np.ndarray, target: np.ndarray, step: int) -> Offset:
@@ -52,6 +55,7 @@ def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
     handover = next((s["t"] for s in steps if s["intervention"]), None)
     policy_steps = steps if handover is None else steps[:handover]
     closest: dict[str, Offset] = {}
+    descent: dict[str, Offset] = {}
     at: dict[str, Offset] = {}
     reason = None
     for step in steps[: len(policy_steps) + (handover is not None)]:
@@ -71,6 +75,8 @@ def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
             here = _offset(tcp, pos, step["t"])
             if name not in closest or here.xy_mm < closest[name].xy_mm:
                 closest[name] = here
+            if here.xy_mm <= DESCENT_RADIUS_MM and (name not in descent or here.z_mm < descent[name].z_mm):
+                descent[name] = here
         obs, *_ = task.step(np.asarray(step["action"], dtype=np.float32))
     if handover is None:
         tcp = task.arm_state().tcp_pos_world
@@ -85,6 +91,7 @@ def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
         reason=reason,
         at_handover=at,
         closest=closest,
+        descent=descent,
     )
 
 
@@ -137,6 +144,11 @@ def summarise(handovers: list[Handover]) -> dict:
             },
             "median_closest_xy_mm": {
                 n: median(xy) if (xy := [h.closest[n].xy_mm for h in group if n in h.closest]) else None for n in names
+            },
+            "median_descent": {
+                n: {"xy_mm": median(h.descent[n].xy_mm for h in hit), "z_mm": median(h.descent[n].z_mm for h in hit)}
+                for n in names
+                if (hit := [h for h in group if n in h.descent])
             },
         }
     return out

@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.bench.handover_probe import as_json, probe_run, summarise
+    from console.bench.handover_probe import DESCENT_RADIUS_MM, as_json, probe_run, summarise
 
     try:
         task, handovers = probe_run(args.run, args.episodes)
@@ -35,11 +35,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"| {h.episode_id} | {h.policy_version} | {step} | {h.reason or '-'} | {h.success} | {where} |")
     summary = summarise(handovers)
     print("\nBy why the person stepped in: episodes, successes after it, median step; median xy / z (mm) to each")
-    print("object at the handover; median closest xy (mm) the policy came to each before it")
+    print("object at the handover; median closest xy (mm) the policy came to each before it; median xy / z of its")
+    print(f"lowest point within {DESCENT_RADIUS_MM:g} mm of each (a grasp or a press)")
     for key, group in summary.items():
         where = ", ".join(f"{n} {v['xy_mm']:.0f} / {v['z_mm']:+.0f}" for n, v in group["median_at_handover"].items())
         closest = ", ".join(f"{n} {v:.0f}" for n, v in group["median_closest_xy_mm"].items() if v is not None)
         head = f"{group['episodes']} episodes, {group['successes']} successes, step {group['median_step']:g}"
-        print(f"- {key}: {head}; at the handover {where}; closest {closest}")
+        low = ", ".join(f"{n} {v['xy_mm']:.0f} / {v['z_mm']:+.0f}" for n, v in group["median_descent"].items())
+        print(f"- {key}: {head}; at the handover {where}; closest {closest}; lowest {low}")
     write_figures(args.out, {"task": task, "run": str(args.run), "summary": summary, "episodes": as_json(handovers)})
     return 0

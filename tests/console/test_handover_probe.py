@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import sim
-from console.bench.handover_probe import probe_run, summarise
+from console.bench.handover_probe import DESCENT_RADIUS_MM, probe_run, summarise
 from graft_core.episode_log import EpisodeLogWriter
 
 TASK = "petri_dish_delid"
@@ -56,6 +56,10 @@ def test_the_handover_is_read_at_the_first_driven_step(tmp_path: Path) -> None:
         assert first.at_handover[name].xy_mm == pytest.approx(np.hypot(d[0], d[1]) * 1000, abs=0.06)
         assert first.at_handover[name].z_mm == pytest.approx(d[2] * 1000, abs=0.06)
         assert first.closest[name].step < 8  # over the policy's own 8 steps only
+        # The start is above the dish: every object has a descent, the lowest of the steps within the radius,
+        # so no lower than the closest step's height.
+        low = first.descent[name]
+        assert low.step < 8 and low.xy_mm <= DESCENT_RADIUS_MM and low.z_mm <= first.closest[name].z_mm
     for name, pos in plain["objects"].items():
         d = plain["tcp"] - pos
         assert second.at_handover[name].xy_mm == pytest.approx(np.hypot(d[0], d[1]) * 1000, abs=0.06)
