@@ -53,34 +53,29 @@ def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
     """Replay one logged episode on `task` (a `sim` task, built with render=False) and read its handover."""
     obs, _ = task.reset(seed=int(meta["seed"]))
     handover = next((s["t"] for s in steps if s["intervention"]), None)
-    policy_steps = steps if handover is None else steps[:handover]
     closest: dict[str, Offset] = {}
     descent: dict[str, Offset] = {}
-    at: dict[str, Offset] = {}
-    reason = None
-    for step in steps[: len(policy_steps) + (handover is not None)]:
+    for step in steps if handover is None else steps[: handover + 1]:
         drift = float(np.abs(np.asarray(obs["state"]) - np.asarray(step["state"])).max())
         if drift > REPLAY_TOLERANCE:
             raise ValueError(
                 f"episode {meta['episode_id']} does not replay: the robot state differs from the log by {drift:.2e} "
                 f"at step {step['t']} (another task version, or a log of another run)"
             )
-        tcp = task.arm_state().tcp_pos_world
-        objects = task.object_positions()
         if step["t"] == handover:
-            reason = task.trouble_reason()
-            at = {name: _offset(tcp, pos, step["t"]) for name, pos in objects.items()}
-            break
-        for name, pos in objects.items():
+            break  # the sim now holds the state the person took over in
+        tcp = task.arm_state().tcp_pos_world
+        for name, pos in task.object_positions().items():
             here = _offset(tcp, pos, step["t"])
             if name not in closest or here.xy_mm < closest[name].xy_mm:
                 closest[name] = here
             if here.xy_mm <= DESCENT_RADIUS_MM and (name not in descent or here.z_mm < descent[name].z_mm):
                 descent[name] = here
         obs, *_ = task.step(np.asarray(step["action"], dtype=np.float32))
-    if handover is None:
-        tcp = task.arm_state().tcp_pos_world
-        at = {name: _offset(tcp, pos, len(steps)) for name, pos in task.object_positions().items()}
+    at_step = len(steps) if handover is None else handover
+    tcp = task.arm_state().tcp_pos_world
+    at = {name: _offset(tcp, pos, at_step) for name, pos in task.object_positions().items()}
+    reason = None if handover is None else task.trouble_reason()
     return Handover(
         episode_id=meta["episode_id"],
         seed=int(meta["seed"]),
