@@ -6,7 +6,10 @@ drifts (another task version, or a log that is not the run's). At the handover, 
 the simulated human drove, or at the end of an episode nobody took over, the probe reads where the tool
 centre point was against each of the task's objects (`object_positions()`) and why recovery looked
 unlikely then (`trouble_reason()`); over the policy's own steps before it, the closest it came to each and
-its lowest point near each (where it grasped or pressed).
+its lowest point near each (where it grasped or pressed). Across episodes, the layout gain says how far
+those lowest points follow each object where the layout puts it: the least-squares slope of the TCP's
+planar position there on the object's own, per axis (1: it goes wherever the object is; 0: to the same
+place on every layout).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 
 REPLAY_TOLERANCE = 1e-5  # largest |replayed - logged| robot-state entry accepted (MuJoCo replays bit-exactly)
 DESCENT_RADIUS_MM = 50.0  # a descent onto an object: the lowest the TCP came within this planar distance of it
+MIN_GAIN_EPISODES = 4  # fewer descents onto an object than this give no layout gain
 
 
 @dataclass
@@ -28,6 +32,7 @@ class Offset:
     xy_mm: float
     z_mm: float
     step: int
+    tcp_xy_m: tuple[float, float]  # where the tool centre point was, world x, y
 
 
 @dataclass
@@ -42,17 +47,20 @@ class Handover:
     at_handover: dict[str, Offset]  # at the handover, or at the episode's last step
     closest: dict[str, Offset]  # over the policy's own steps: the planar closest approach to each object
     descent: dict[str, Offset]  # over them: the lowest point within DESCENT_RADIUS_MM of each (a grasp, a press)
+    placed_xy_m: dict[str, tuple[float, float]]  # each object's world x, y at the episode's first step
 
 
 def _offset(tcp: np.ndarray, target: np.ndarray, step: int) -> Offset:
     d = tcp - target
-    return Offset(round(float(np.hypot(d[0], d[1])) * 1000, 1), round(float(d[2]) * 1000, 1), step)
+    xy = (round(float(tcp[0]), 5), round(float(tcp[1]), 5))
+    return Offset(round(float(np.hypot(d[0], d[1])) * 1000, 1), round(float(d[2]) * 1000, 1), step, xy)
 
 
 def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
     """Replay one logged episode on `task` (a `sim` task, built with render=False) and read its handover."""
     obs, _ = task.reset(seed=int(meta["seed"]))
     handover = next((s["t"] for s in steps if s["intervention"]), None)
+    placed = {name: (float(pos[0]), float(pos[1])) for name, pos in task.object_positions().items()}
     closest: dict[str, Offset] = {}
     descent: dict[str, Offset] = {}
     for step in steps if handover is None else steps[: handover + 1]:
@@ -87,6 +95,7 @@ def replay_handover(task, meta: dict, steps: list[dict]) -> Handover:
         at_handover=at,
         closest=closest,
         descent=descent,
+        placed_xy_m=placed,
     )
 
 
@@ -147,6 +156,32 @@ def summarise(handovers: list[Handover]) -> dict:
             },
         }
     return out
+
+
+def layout_gain(handovers: list[Handover], name: str) -> list[float] | None:
+    """[x, y] slope of the TCP's planar position at its lowest point near object `name` on where the layout
+    put the object, over the episodes with such a descent; None with fewer than MIN_GAIN_EPISODES of them
+    or an object that did not move."""
+    hit = [h for h in handovers if name in h.descent]
+    if len(hit) < MIN_GAIN_EPISODES:
+        return None
+    placed = np.array([h.placed_xy_m[name] for h in hit])  # (N, 2)
+    reached = np.array([h.descent[name].tcp_xy_m for h in hit])  # (N, 2)
+    spread = placed - placed.mean(axis=0)
+    var = (spread**2).sum(axis=0)  # (2,)
+    if np.any(var < 1e-10):
+        return None
+    slope = (spread * (reached - reached.mean(axis=0))).sum(axis=0) / var
+    return [round(float(g), 3) for g in slope]
+
+
+def layout_gains(handovers: list[Handover]) -> dict[str, dict[str, list[float] | None]]:
+    """Each object's layout gain over the whole run and over its first and second half of episodes (does
+    the grasp come to follow the object as the run learns?)."""
+    half = len(handovers) // 2
+    parts = {"all": handovers, "first_half": handovers[:half], "second_half": handovers[half:]}
+    names = handovers[0].placed_xy_m if handovers else {}
+    return {n: {part: layout_gain(group, n) for part, group in parts.items()} for n in names}
 
 
 def as_json(handovers: list[Handover]) -> list[dict]:

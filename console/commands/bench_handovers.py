@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.bench.handover_probe import DESCENT_RADIUS_MM, as_json, probe_run, summarise
+    from console.bench.handover_probe import DESCENT_RADIUS_MM, as_json, layout_gains, probe_run, summarise
 
     try:
         task, handovers = probe_run(args.run, args.episodes)
@@ -43,5 +43,12 @@ def run(args: argparse.Namespace) -> int:
         head = f"{group['episodes']} episodes, {group['successes']} successes, step {group['median_step']:g}"
         low = ", ".join(f"{n} {v['xy_mm']:.0f} / {v['z_mm']:+.0f}" for n, v in group["median_descent"].items())
         print(f"- {key}: {head}; at the handover {where}; closest {closest}; lowest {low}")
-    write_figures(args.out, {"task": task, "run": str(args.run), "summary": summary, "episodes": as_json(handovers)})
+    gains = layout_gains(handovers)
+    print("\nLayout gain of that lowest point (x, y: 1 follows the object wherever the layout puts it, 0 goes to")
+    print("the same place on every layout), over all episodes / the first half / the second half:")
+    for name, parts in gains.items():
+        text = " / ".join("-" if g is None else f"{g[0]:.2f}, {g[1]:.2f}" for g in parts.values())
+        print(f"- {name}: {text}")
+    figures = {"task": task, "run": str(args.run), "summary": summary, "layout_gain": gains}
+    write_figures(args.out, {**figures, "episodes": as_json(handovers)})
     return 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import sim
-from console.bench.handover_probe import DESCENT_RADIUS_MM, probe_run, summarise
+from console.bench.handover_probe import DESCENT_RADIUS_MM, Handover, Offset, layout_gain, probe_run, summarise
 from graft_core.episode_log import EpisodeLogWriter
 
 TASK = "petri_dish_delid"
@@ -24,11 +24,11 @@ def _log(
     obs, _ = env.reset(seed=seed)
     meta = {"task": TASK, "method": "graft", "seed": seed, "episode_id": f"ep{index:06d}", "is_demonstration": False}
     writer = EpisodeLogWriter(run / "episodes" / f"episode_{index:06d}.mcap", meta)
-    seen = {}
+    seen = {"placed": env.object_positions()}
     for t, action in enumerate(actions):
         driven = driven_from is not None and t >= driven_from
         if t == driven_from:
-            seen = {"tcp": env.arm_state().tcp_pos_world.copy(), "objects": env.object_positions()}
+            seen.update(tcp=env.arm_state().tcp_pos_world.copy(), objects=env.object_positions())
             seen["reason"] = env.trouble_reason()
         logged = {**obs, "state": np.asarray(obs["state"]) + 0.01} if t == tamper_at else obs
         writer.write_step(t, logged, action, 0.0, driven, {"policy_version": 7})
@@ -36,7 +36,7 @@ def _log(
     writer.write_final_observation(obs)
     writer.close(False, True)
     if driven_from is None:
-        seen = {"tcp": env.arm_state().tcp_pos_world.copy(), "objects": env.object_positions(), "reason": None}
+        seen.update(tcp=env.arm_state().tcp_pos_world.copy(), objects=env.object_positions(), reason=None)
     return seen
 
 
@@ -60,12 +60,35 @@ def test_the_handover_is_read_at_the_first_driven_step(tmp_path: Path) -> None:
         # so no lower than the closest step's height.
         low = first.descent[name]
         assert low.step < 8 and low.xy_mm <= DESCENT_RADIUS_MM and low.z_mm <= first.closest[name].z_mm
+        assert first.placed_xy_m[name] == pytest.approx(tuple(seen["placed"][name][:2]))  # where reset put it
+        assert first.at_handover[name].tcp_xy_m == pytest.approx(tuple(seen["tcp"][:2]), abs=1e-5)
     for name, pos in plain["objects"].items():
         d = plain["tcp"] - pos
         assert second.at_handover[name].xy_mm == pytest.approx(np.hypot(d[0], d[1]) * 1000, abs=0.06)
     summary = summarise(handovers)
     assert summary["not taken over"]["episodes"] == 1
     assert sum(group["episodes"] for group in summary.values()) == 2
+
+
+def _descending_onto(placed: list[tuple[float, float]], reached: list[tuple[float, float]]) -> list[Handover]:
+    """Episodes whose lowest point near "tube" was at `reached` while the layout put it at `placed`."""
+    return [
+        Handover(f"ep{i}", i, 0, 10, False, None, None, {}, {}, {"tube": Offset(1.0, 0.0, 5, r)}, {"tube": p})
+        for i, (p, r) in enumerate(zip(placed, reached, strict=True))
+    ]
+
+
+def test_the_layout_gain_is_how_far_the_descent_follows_the_object() -> None:
+    rng = np.random.default_rng(0)
+    placed = [tuple(p) for p in rng.uniform(-0.03, 0.03, size=(8, 2)) + [0.4, -0.1]]
+    half_way = [(0.5 * x + 0.2, -0.25 * y + 0.1) for x, y in placed]  # follows x halfway, y a quarter backwards
+    assert layout_gain(_descending_onto(placed, half_way), "tube") == pytest.approx([0.5, -0.25], abs=1e-3)
+    assert layout_gain(_descending_onto(placed, placed), "tube") == pytest.approx([1.0, 1.0], abs=1e-3)
+    same_place = [(0.41, -0.09)] * 8
+    assert layout_gain(_descending_onto(placed, same_place), "tube") == pytest.approx([0.0, 0.0], abs=1e-3)
+    assert layout_gain(_descending_onto(placed[:3], half_way[:3]), "tube") is None  # too few descents
+    assert layout_gain(_descending_onto([placed[0]] * 8, half_way), "tube") is None  # an object that never moved
+    assert layout_gain(_descending_onto(placed, half_way), "rotor") is None  # no descent onto it
 
 
 def test_a_log_that_does_not_replay_is_refused(tmp_path: Path) -> None:
@@ -85,6 +108,9 @@ def test_the_command_writes_its_figures(tmp_path: Path) -> None:
     assert main(["bench", "handovers", str(tmp_path), "--out", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["task"] == TASK and figures["episodes"][0]["handover_step"] == 3
+    # One episode gives no slope: every object's gain is reported, and empty.
+    assert set(figures["layout_gain"]) == set(figures["episodes"][0]["placed_xy_m"])
+    assert all(g is None for parts in figures["layout_gain"].values() for g in parts.values())
 
 
 def test_a_folder_without_episodes_is_a_clear_error(tmp_path: Path) -> None:
