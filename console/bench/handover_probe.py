@@ -7,9 +7,9 @@ the simulated human drove, or at the end of an episode nobody took over, the pro
 centre point was against each of the task's objects (`object_positions()`) and why recovery looked
 unlikely then (`trouble_reason()`); over the policy's own steps before it, the closest it came to each and
 its lowest point near each (where it grasped or pressed). Across episodes, the layout gain says how far
-those lowest points follow each object where the layout puts it: the least-squares slope of the TCP's
-planar position there on the object's own, per axis (1: it goes wherever the object is; 0: to the same
-place on every layout).
+those lowest points follow each object where the layout puts it: the follow bench's gain (the slope of the
+TCP's planar position on the object's, per axis; 1: it goes wherever the object is; 0: to the same place
+on every layout), read at those points.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import numpy as np
 
 REPLAY_TOLERANCE = 1e-5  # largest |replayed - logged| robot-state entry accepted (MuJoCo replays bit-exactly)
 DESCENT_RADIUS_MM = 50.0  # a descent onto an object: the lowest the TCP came within this planar distance of it
-MIN_GAIN_EPISODES = 4  # fewer descents onto an object than this give no layout gain
 
 
 @dataclass
@@ -159,20 +158,21 @@ def summarise(handovers: list[Handover]) -> dict:
 
 
 def layout_gain(handovers: list[Handover], name: str) -> list[float] | None:
-    """[x, y] slope of the TCP's planar position at its lowest point near object `name` on where the layout
-    put the object, over the episodes with such a descent; None with fewer than MIN_GAIN_EPISODES of them
-    or an object that did not move."""
+    """[x, y] gain of the TCP's planar position at its lowest point near object `name` on where the layout
+    put the object (`follow_gains`' slope, one object), over the episodes with such a descent; None with
+    too few of them for the fit or an object that did not move."""
+    from console.bench.follow_probe import follow_gains
+
     hit = [h for h in handovers if name in h.descent]
-    if len(hit) < MIN_GAIN_EPISODES:
+    placed = np.array([h.placed_xy_m[name] for h in hit]).reshape(-1, 1, 2)  # (N, 1, 2)
+    reached = np.array([h.descent[name].tcp_xy_m for h in hit]).reshape(-1, 2)  # (N, 2)
+    if len(hit) == 0 or np.any(placed.std(axis=0) < 1e-6):
         return None
-    placed = np.array([h.placed_xy_m[name] for h in hit])  # (N, 2)
-    reached = np.array([h.descent[name].tcp_xy_m for h in hit])  # (N, 2)
-    spread = placed - placed.mean(axis=0)
-    var = (spread**2).sum(axis=0)  # (2,)
-    if np.any(var < 1e-10):
+    try:
+        gain = follow_gains(reached, placed)  # (1, 2)
+    except ValueError:  # too few episodes for the fit
         return None
-    slope = (spread * (reached - reached.mean(axis=0))).sum(axis=0) / var
-    return [round(float(g), 3) for g in slope]
+    return [round(float(g), 3) for g in gain[0]]
 
 
 def layout_gains(handovers: list[Handover]) -> dict[str, dict[str, list[float] | None]]:
