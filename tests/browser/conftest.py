@@ -7,8 +7,10 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 import uvicorn
 
@@ -93,3 +95,33 @@ def screenshot(page, name: str, wait_s: float = 0.0) -> None:
         time.sleep(wait_s)
     if SCREENSHOT_DIR:
         page.screenshot(path=str(Path(SCREENSHOT_DIR) / f"console_{name}.png"))
+
+
+def raise_the_tool(manager, set_goal: Callable[[np.ndarray, np.ndarray], None], attempts: int = 3) -> np.ndarray:
+    """Early in a fresh episode, `set_goal(position, wxyz)` 3 cm above the tool; wait until it rises 15 mm.
+
+    A new episode drops the goal (the arm starts elsewhere), and a slow machine may end the episode before the
+    arm gets there: then try again in the next one, up to `attempts` episodes. Returns where the tool started.
+    """
+    for _attempt in range(attempts):
+        episode = manager.frame.episode
+        wait_for(lambda e=episode: manager.frame.episode > e, 60, 0.005)
+        episode = manager.frame.episode
+        # Past the episode's first steps: the gizmo's re-seating on the tool (and its echo) come before the goal.
+        wait_for(lambda e=episode: manager.frame.episode != e or manager.frame.episode_step >= 3, 10, 0.005)
+        if manager.frame.episode != episode:
+            continue
+        start, quat = manager.frame.tcp_pos.copy(), manager.frame.tcp_quat_wxyz.copy()
+        set_goal(start + np.array([0.0, 0.0, 0.03]), quat)
+        wait_for(lambda s=start, e=episode: manager.frame.tcp_pos[2] > s[2] + 0.015 or manager.frame.episode != e, 30)
+        if manager.frame.episode == episode:
+            return start
+    raise AssertionError(f"in {attempts} episodes the tool never rose to its goal before the episode ended")
+
+
+def release(manager) -> None:
+    """Hand back for whoever still drives, so a failed test leaves the next one a robot it can take over."""
+    owner = manager.driver()["owner"]
+    if owner is not None:
+        with contextlib.suppress(RunError):
+            manager.hand_back(owner)

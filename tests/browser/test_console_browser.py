@@ -10,7 +10,7 @@ import pytest
 
 from graft_core.episode_log import read_episode, read_proposals
 from graft_core.replay.windows import frame_key
-from tests.browser.conftest import screenshot
+from tests.browser.conftest import raise_the_tool, release, screenshot
 from tests.console.helpers import wait_for
 
 pytestmark = pytest.mark.browser
@@ -36,26 +36,30 @@ def dashboard(console, browser):
 def test_viser_view_takes_over_and_hands_back(console, browser, dashboard):
     manager = console.manager
     page = browser.new_page(viewport={"width": 1500, "height": 950})
-    page.goto(console.viser_url)
-    take = page.get_by_role("button", name="Take over")
-    take.wait_for(timeout=30_000)
-    wait_for(lambda: manager.run.runtime.actor.last_chunk is not None, 30)
-    wait_for(lambda: len(manager.history()) >= 1, 60)
-    screenshot(page, "viser", wait_s=4)
-    take.click(force=True)  # the 3D canvas keeps the page busy, so it is never "stable" for Playwright
-    owner = wait_for(lambda: manager.driver()["owner"], 10)
-    assert owner.startswith("viser-")
-    # The gizmo is this tab's only: drive it as its update callback would, then check the arm follows.
-    panel = console.app.state.viewer.panels[int(owner.removeprefix("viser-"))]
-    start = manager.frame.tcp_pos.copy()
-    goal = start + np.array([0.0, 0.0, 0.03])
-    panel.gizmo.position = goal
-    manager.set_goal(owner, goal, manager.frame.tcp_quat_wxyz)
-    wait_for(lambda: manager.frame.tcp_pos[2] > start[2] + 0.015, 10)
-    screenshot(page, "viser_driving", wait_s=1)
-    page.get_by_role("button", name="Hand back").click(force=True)
-    wait_for(lambda: manager.driver()["owner"] is None, 10)
-    page.close()
+    try:
+        page.goto(console.viser_url)
+        take = page.get_by_role("button", name="Take over")
+        take.wait_for(timeout=30_000)
+        wait_for(lambda: manager.run.runtime.actor.last_chunk is not None, 30)
+        wait_for(lambda: len(manager.history()) >= 1, 60)
+        screenshot(page, "viser", wait_s=4)
+        take.click(force=True)  # the 3D canvas keeps the page busy, so it is never "stable" for Playwright
+        owner = wait_for(lambda: manager.driver()["owner"], 10)
+        assert owner.startswith("viser-")
+        # The gizmo is this tab's only: drive it as its update callback would, then check the arm follows.
+        panel = console.app.state.viewer.panels[int(owner.removeprefix("viser-"))]
+
+        def set_goal(goal: np.ndarray, quat: np.ndarray) -> None:
+            panel.gizmo.position = goal
+            manager.set_goal(owner, goal, quat)
+
+        raise_the_tool(manager, set_goal)
+        screenshot(page, "viser_driving", wait_s=1)
+        page.get_by_role("button", name="Hand back").click(force=True)
+        wait_for(lambda: manager.driver()["owner"] is None, 10)
+    finally:
+        release(manager)
+        page.close()
 
 
 def test_keys_drive_and_only_those_steps_carry_h1(console, dashboard):

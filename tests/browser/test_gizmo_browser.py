@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from console.live.run_manager import RunError, StartRequest
+from tests.browser.conftest import raise_the_tool, release
 from tests.console.helpers import wait_for
 
 pytestmark = pytest.mark.browser
@@ -92,42 +93,23 @@ def test_a_gizmo_drag_from_the_viser_client_sets_the_goal_and_the_arm_follows(co
         teleop = manager.teleop
 
         wait_for(lambda: worker.evaluate("() => self.__viserSocket !== undefined"), 10)
-        # A new episode drops the goal (the arm starts elsewhere): drag early in one, and again in the next
-        # should that one end before the arm got there (the machine may step slowly).
-        for _attempt in range(3):
-            episode = manager.frame.episode
-            wait_for(lambda e=episode: manager.frame.episode > e, 60, 0.005)
-            episode = manager.frame.episode
-            # Past the episode's first steps: the gizmo's re-seating on the tool (and its echo) come before the drag.
-            wait_for(lambda e=episode: manager.frame.episode != e or manager.frame.episode_step >= 3, 10, 0.005)
-            if manager.frame.episode != episode:
-                continue
-            start, quat = manager.frame.tcp_pos.copy(), manager.frame.tcp_quat_wxyz.copy()
-            goal = start + np.array([0.0, 0.0, 0.03])
+
+        def drag(goal: np.ndarray, quat: np.ndarray) -> None:
             for message in gizmo_drag(client_id, goal, quat):
                 worker.evaluate(SEND, list(message))
             # (The page's client may itself report the gizmo where it was seated, on the tool, before the drag.)
-            wait_for(lambda g=goal: teleop._goal is not None and np.allclose(teleop._goal[0], g, atol=1e-6), 10, 0.005)
+            wait_for(lambda: teleop._goal is not None and np.allclose(teleop._goal[0], goal, atol=1e-6), 10, 0.005)
             goal_pos, goal_quat = teleop._goal
             np.testing.assert_allclose(goal_pos, goal, atol=1e-9)  # the commanded goal is the gizmo's pose
             np.testing.assert_allclose(goal_quat, quat / np.linalg.norm(quat), atol=1e-9)
             np.testing.assert_allclose(panel.gizmo.position, goal, atol=1e-9)  # viser moved its handle first
             assert manager.driver()["owner"] == owner
-            # And the arm rises towards it, within the episode the goal was set in.
-            rose = wait_for(
-                lambda s=start, e=episode: manager.frame.tcp_pos[2] > s[2] + 0.015 or manager.frame.episode != e, 30
-            )
-            if manager.frame.episode == episode and rose:
-                break
-        else:
-            raise AssertionError("in three episodes the arm never reached the gizmo's goal before the episode ended")
+
+        start = raise_the_tool(manager, drag)
         tcp = manager.frame.tcp_pos
         assert abs(tcp[0] - start[0]) < 0.01 and abs(tcp[1] - start[1]) < 0.01, "it rose straight up"
         page.get_by_role("button", name="Hand back").click(force=True, timeout=90_000)
         wait_for(lambda: manager.driver()["owner"] is None, 10)
     finally:
-        owner = manager.driver()["owner"]
-        if owner is not None:
-            with contextlib.suppress(RunError):
-                manager.hand_back(owner)
+        release(manager)
         page.close()
