@@ -184,5 +184,28 @@ def layout_gains(handovers: list[Handover]) -> dict[str, dict[str, list[float] |
     return {n: {part: layout_gain(group, n) for part, group in parts.items()} for n in names}
 
 
+def placement_errors(handovers: list[Handover]) -> dict[str, dict[str, list[float] | None]]:
+    """Per object, over the whole run and its first and second half of episodes: the median |x| and |y|
+    (mm) of the lowest point near it from where the layout put it, and how many such descents there were.
+    A gain near 1 with an error of millimetres is a press on the right object in the wrong place."""
+    half = len(handovers) // 2
+    parts = {"all": handovers, "first_half": handovers[:half], "second_half": handovers[half:]}
+    names = handovers[0].placed_xy_m if handovers else {}
+    out: dict[str, dict[str, list[float] | None]] = {}
+    for name in names:
+        out[name] = {}
+        for part, group in parts.items():
+            hit = [h for h in group if name in h.descent]
+            if not hit:
+                out[name][part] = None
+                continue
+            error = np.abs(
+                np.array([h.descent[name].tcp_xy_m for h in hit]) - np.array([h.placed_xy_m[name] for h in hit])
+            )  # (N, 2) m
+            x_mm, y_mm = np.median(error, axis=0) * 1000
+            out[name][part] = [round(float(x_mm), 1), round(float(y_mm), 1), len(hit)]
+    return out
+
+
 def as_json(handovers: list[Handover]) -> list[dict]:
     return [asdict(h) for h in handovers]

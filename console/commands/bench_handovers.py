@@ -15,7 +15,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.bench.handover_probe import DESCENT_RADIUS_MM, as_json, layout_gains, probe_run, summarise
+    from console.bench.handover_probe import (
+        DESCENT_RADIUS_MM,
+        as_json,
+        layout_gains,
+        placement_errors,
+        probe_run,
+        summarise,
+    )
 
     try:
         task, handovers = probe_run(args.run, args.episodes)
@@ -49,6 +56,17 @@ def run(args: argparse.Namespace) -> int:
     for name, parts in gains.items():
         text = " / ".join("-" if g is None else f"{g[0]:.2f}, {g[1]:.2f}" for g in parts.values())
         print(f"- {name}: {text}")
-    figures = {"task": task, "run": str(args.run), "summary": summary, "layout_gain": gains}
+    errors = placement_errors(handovers)
+    print("\nIts error from the object, median |x|, |y| (mm) and descents, over all / first half / second half:")
+    for name, parts in errors.items():
+        text = " / ".join("-" if e is None else f"{e[0]:.1f}, {e[1]:.1f} ({e[2]})" for e in parts.values())
+        print(f"- {name}: {text}")
+    figures = {
+        "task": task,
+        "run": str(args.run),
+        "summary": summary,
+        "layout_gain": gains,
+        "placement_error": errors,
+    }
     write_figures(args.out, {**figures, "episodes": as_json(handovers)})
     return 0

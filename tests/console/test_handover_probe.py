@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 import sim
-from console.bench.handover_probe import DESCENT_RADIUS_MM, Handover, Offset, layout_gain, probe_run, summarise
+from console.bench.handover_probe import (
+    DESCENT_RADIUS_MM,
+    Handover,
+    Offset,
+    layout_gain,
+    placement_errors,
+    probe_run,
+    summarise,
+)
 from graft_core.episode_log import EpisodeLogWriter
 
 TASK = "petri_dish_delid"
@@ -91,6 +99,18 @@ def test_the_layout_gain_is_how_far_the_descent_follows_the_object() -> None:
     assert layout_gain(_descending_onto(placed, half_way), "rotor") is None  # no descent onto it
 
 
+def test_the_placement_error_is_the_median_miss_per_axis_and_half() -> None:
+    placed = [(0.40 + 0.005 * i, -0.10) for i in range(6)]
+    # The first three miss by 4 mm along x, the last three by 1 mm along x and 6 mm along y (either sign).
+    misses = [(0.004, 0.0), (-0.004, 0.0), (0.004, 0.0), (0.001, 0.006), (-0.001, -0.006), (0.001, 0.006)]
+    reached = [(x + dx, y + dy) for (x, y), (dx, dy) in zip(placed, misses, strict=True)]
+    errors = placement_errors(_descending_onto(placed, reached))
+    assert errors["tube"]["first_half"] == pytest.approx([4.0, 0.0, 3])
+    assert errors["tube"]["second_half"] == pytest.approx([1.0, 6.0, 3])
+    assert errors["tube"]["all"] == pytest.approx([2.5, 3.0, 6])
+    assert placement_errors([]) == {}
+
+
 def test_a_log_that_does_not_replay_is_refused(tmp_path: Path) -> None:
     actions = np.zeros((5, 7), dtype=np.float32)
     _log(tmp_path, 0, seed=3, actions=actions, driven_from=None, tamper_at=2)
@@ -111,6 +131,14 @@ def test_the_command_writes_its_figures(tmp_path: Path) -> None:
     # One episode gives no slope: every object's gain is reported, and empty.
     assert set(figures["layout_gain"]) == set(figures["episodes"][0]["placed_xy_m"])
     assert all(g is None for parts in figures["layout_gain"].values() for g in parts.values())
+    # Its placement error is the one episode's own miss where it went lowest near each object.
+    episode = figures["episodes"][0]
+    assert any(name in episode["descent"] for name in figures["placement_error"])
+    for name, parts in figures["placement_error"].items():
+        if name in episode["descent"]:
+            miss = np.abs(np.array(episode["descent"][name]["tcp_xy_m"]) - episode["placed_xy_m"][name]) * 1000
+            assert parts["all"] == pytest.approx([*miss, 1], abs=0.06)
+            assert parts["first_half"] is None  # half of one episode is none
 
 
 def test_a_folder_without_episodes_is_a_clear_error(tmp_path: Path) -> None:
