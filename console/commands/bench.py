@@ -30,6 +30,11 @@ BENCHMARKS = (
         "a run's logged episodes replayed: where the policy was at a takeover",
     ),
     (
+        "draws",
+        "console.commands.bench_draws",
+        "a policy's miss at an object: the spread of its chunks over noise draws against where they aim",
+    ),
+    (
         "learner-process",
         "console.commands.bench_learner_process",
         "the learner beside a 10 Hz loop (process or thread) against alone; publication, shipping, restart",
