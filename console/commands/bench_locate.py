@@ -2,8 +2,9 @@
 
 Episode-start frames of `--episodes` layouts (seeds clear of training and evaluation) go through the
 prior's frozen prefix; a held-out ridge probe (console.bench.locate_probe) then predicts the objects'
-planar offsets from the pooled context (what the critics read by default) and from every view's patch
-tokens (`learner.critic_input=view_tokens`).
+planar offsets from the pooled context (what the critics read by default), from every view's patch
+tokens (`learner.critic_input=view_tokens`) and, where the prior has them, from the soft-argmax keypoints
+that its action expert reads of the views.
 """
 
 from __future__ import annotations
@@ -21,7 +22,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True)
     parser.add_argument("--episodes", type=int, default=400, help="layouts (episode starts) to probe")
     parser.add_argument("--train-share", type=float, default=0.75, help="share of layouts the probe is fitted on")
-    parser.add_argument("--prior", type=Path, default=None, help="prior folder (default: the shipped prior)")
+    parser.add_argument(
+        "--prior",
+        type=Path,
+        default=None,
+        help="prior folder (its rl-cp policy) or exported policy folder (`graft export`); default: the shipped prior",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
 
 
@@ -31,27 +37,35 @@ def run(args: argparse.Namespace) -> int:
 
     import sim
     from console.bench.locate_probe import ridge_probe
-    from graft_core.checkpoint import DEFAULT_PRIOR_DIR, policy_from_prior
+    from console.commands.export_eval import policy_argument
+    from graft_core.checkpoint import DEFAULT_PRIOR_DIR
     from graft_core.model.obs import batch_from_observations
 
     n_train = int(args.episodes * args.train_share)
     if args.episodes < 4 or not 1 < n_train < args.episodes:
         raise SystemExit("graft bench locate: --episodes and --train-share leave no layouts to fit or to score")
-    policy = policy_from_prior(args.prior or DEFAULT_PRIOR_DIR, method="rl-cp").eval()
+    policy = policy_argument(args.prior or DEFAULT_PRIOR_DIR, "rl-cp").eval()
     cfg = policy.cfg.prefix
     env = sim.make(args.task, image_size=cfg.image_size, patch_size=cfg.patch_size)
-    context, tokens, offsets = [], [], []
+    keypoints = policy.head.expert.keypoints  # what the action expert reads of the views (None without them)
+    context, tokens, points, offsets = [], [], [], []
     for seed in range(FIRST_SEED, FIRST_SEED + args.episodes):
         obs, _ = env.reset(seed=seed)
         with torch.no_grad():
             prefix = policy.encode(batch_from_observations([obs], cfg))
         context.append(prefix.context[0].numpy())  # (d,)
         tokens.append(np.concatenate([prefix.view_tokens[v][0].flatten().numpy() for v in cfg.views]))  # (V*P*d,)
+        if keypoints is not None:
+            with torch.no_grad():
+                points.append(keypoints.positions(prefix.view_tokens)[0].numpy())  # (V*K*2,)
         offsets.append(np.concatenate([env.object_offsets[k] for k in sorted(env.object_offsets)]))  # (2K,)
     env.close()
     targets = np.stack(offsets) * 1000.0  # mm
     rows = []
-    for name, features in (("pooled context", np.stack(context)), ("view tokens", np.stack(tokens))):
+    features_by_name = {"pooled context": np.stack(context), "view tokens": np.stack(tokens)}
+    if points:
+        features_by_name["action expert's keypoints"] = np.stack(points)
+    for name, features in features_by_name.items():
         for lam in LAMBDAS:
             fit = ridge_probe(features, targets, n_train, lam)
             rows.append({"features": name, "lambda": lam, "r2": fit["r2"], "rmse_mm": fit["rmse"]})
