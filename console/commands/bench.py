@@ -21,7 +21,11 @@ BENCHMARKS = (
         "behaviour cloning given the true state, no images: does the state hold what the expert uses",
     ),
     ("critic", "console.commands.bench_critic", "fresh critics on a run's replay: what their action gradient says"),
-    ("locate", "console.commands.bench_locate", "how precisely the critics' inputs place the task's objects"),
+    (
+        "locate",
+        "console.commands.bench_locate",
+        "how precisely the critics' inputs and the action expert's keypoints place the task's objects",
+    ),
     ("follow", "console.commands.bench_follow", "does the policy's end effector follow the objects' layout"),
     ("takeovers", "console.commands.bench_takeovers", "would the simulated human take over the policy's own successes"),
     (
