@@ -175,11 +175,16 @@ def layout_gain(handovers: list[Handover], name: str) -> list[float] | None:
     return [round(float(g), 3) for g in gain[0]]
 
 
+def run_parts(handovers: list[Handover]) -> dict[str, list[Handover]]:
+    """The run's episodes whole and by half (does it change as the run learns?)."""
+    half = len(handovers) // 2
+    return {"all": handovers, "first_half": handovers[:half], "second_half": handovers[half:]}
+
+
 def layout_gains(handovers: list[Handover]) -> dict[str, dict[str, list[float] | None]]:
     """Each object's layout gain over the whole run and over its first and second half of episodes (does
     the grasp come to follow the object as the run learns?)."""
-    half = len(handovers) // 2
-    parts = {"all": handovers, "first_half": handovers[:half], "second_half": handovers[half:]}
+    parts = run_parts(handovers)
     names = handovers[0].placed_xy_m if handovers else {}
     return {n: {part: layout_gain(group, n) for part, group in parts.items()} for n in names}
 
@@ -188,8 +193,7 @@ def placement_errors(handovers: list[Handover]) -> dict[str, dict[str, list[floa
     """Per object, over the whole run and its first and second half of episodes: the median |x| and |y|
     (mm) of the lowest point near it from where the layout put it, and how many such descents there were.
     A gain near 1 with an error of millimetres is a press on the right object in the wrong place."""
-    half = len(handovers) // 2
-    parts = {"all": handovers, "first_half": handovers[:half], "second_half": handovers[half:]}
+    parts = run_parts(handovers)
     names = handovers[0].placed_xy_m if handovers else {}
     out: dict[str, dict[str, list[float] | None]] = {}
     for name in names:

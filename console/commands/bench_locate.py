@@ -53,11 +53,10 @@ def run(args: argparse.Namespace) -> int:
         obs, _ = env.reset(seed=seed)
         with torch.no_grad():
             prefix = policy.encode(batch_from_observations([obs], cfg))
+            if keypoints is not None:
+                points.append(keypoints.positions(prefix.view_tokens)[0].numpy())  # (V*K*2,)
         context.append(prefix.context[0].numpy())  # (d,)
         tokens.append(np.concatenate([prefix.view_tokens[v][0].flatten().numpy() for v in cfg.views]))  # (V*P*d,)
-        if keypoints is not None:
-            with torch.no_grad():
-                points.append(keypoints.positions(prefix.view_tokens)[0].numpy())  # (V*K*2,)
         offsets.append(np.concatenate([env.object_offsets[k] for k in sorted(env.object_offsets)]))  # (2K,)
     env.close()
     targets = np.stack(offsets) * 1000.0  # mm
